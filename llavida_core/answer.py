@@ -1,0 +1,172 @@
+"""The answer grammar (METRICS.md "Answers"): formatting, loss spans, and the one parser.
+
+Canonical answer (paper appendix B)::
+
+    <prediction> ... </prediction> <think> ... </think>
+
+    ### Correct action: [['STRAIGHT', 'MAINTAIN'], ['STRAIGHT', 'MAINTAIN'], ['VEER_LEFT', 'DECELERATE']]
+
+    ### 3-second trajectory: [(0.01, 4.52), ..., (0.30, 27.10)]
+
+The direct-output form drops ``<prediction>`` and ``<think>``. The reward, ``evaluate`` and ``predict``
+all parse through :func:`parse_answer`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+LATERAL = ("TURN_LEFT", "CHANGE_LANE_LEFT", "VEER_LEFT", "STRAIGHT", "VEER_RIGHT", "CHANGE_LANE_RIGHT",
+           "TURN_RIGHT")
+LONGITUDINAL = ("REVERSE", "BRAKE_TO_STOP", "DECELERATE", "MAINTAIN", "ACCELERATE")
+
+ACTION_HEADER = "### Correct action:"
+TRAJECTORY_HEADER = "### 3-second trajectory:"
+DIRECT_TRIGGER = ACTION_HEADER  # a direct-output answer starts with this header
+
+# Span ids of answer tokens (DESIGN.md "Loss spans"). Prompt and image tokens are SPAN_PROMPT.
+SPAN_PROMPT, SPAN_OTHER, SPAN_REASONING, SPAN_META, SPAN_TRAJECTORY = 0, 1, 2, 3, 4
+SPAN_NAMES = {SPAN_PROMPT: "prompt", SPAN_OTHER: "other", SPAN_REASONING: "reasoning", SPAN_META: "meta_action",
+              SPAN_TRAJECTORY: "trajectory"}
+
+
+def _num(v: float) -> str:
+    s = f"{float(v):.2f}"
+    return "0.00" if s == "-0.00" else s
+
+
+def format_trajectory(trajectory) -> str:
+    pts = np.asarray(trajectory, dtype=np.float64).reshape(-1, 2)
+    return "[" + ", ".join(f"({_num(x)}, {_num(y)})" for x, y in pts) + "]"
+
+
+def format_actions(actions) -> str:
+    return "[" + ", ".join(f"['{lat}', '{lon}']" for lat, lon in actions) + "]"
+
+
+def format_answer(trajectory, meta_actions, *, prediction: str | None = None, reasoning: str | None = None,
+                  direct: bool = False) -> str:
+    tail = f"{ACTION_HEADER} {format_actions(meta_actions)}\n\n{TRAJECTORY_HEADER} {format_trajectory(trajectory)}"
+    if direct:
+        return tail
+    head = ""
+    if prediction is not None:
+        head += f"<prediction> {prediction} </prediction> "
+    if reasoning is not None:
+        head += f"<think> {reasoning} </think>"
+    return f"{head.rstrip()}\n\n{tail}" if head else tail
+
+
+# ---------------------------------------------------------------- spans
+_REASON_RE = re.compile(r"<prediction>.*?</prediction>|<think>.*?</think>", re.S)
+_LIST_RE = re.compile(r"\[.*?\]\]|\[[^\]]*\]", re.S)
+
+
+def answer_spans(text: str) -> list[tuple[int, int, int]]:
+    """Character spans ``(start, end, span_id)`` of reasoning, meta-action and trajectory in an answer.
+
+    Characters outside every span are SPAN_OTHER (headers, separators, end-of-turn text).
+    """
+    spans: list[tuple[int, int, int]] = [(m.start(), m.end(), SPAN_REASONING) for m in _REASON_RE.finditer(text)]
+    for header, span_id, pattern in ((ACTION_HEADER, SPAN_META, re.compile(r"\s*(\[\s*\[.*?\]\s*\])", re.S)),
+                                     (TRAJECTORY_HEADER, SPAN_TRAJECTORY, re.compile(r"\s*(\[[^\]]*\])", re.S))):
+        at = text.find(header)
+        if at < 0:
+            continue
+        m = pattern.match(text, at + len(header))
+        if m:
+            spans.append((m.start(1), m.end(1), span_id))
+    return sorted(spans)
+
+
+def char_span_ids(text: str) -> np.ndarray:
+    """Span id of every character of ``text``."""
+    ids = np.full(len(text), SPAN_OTHER, dtype=np.int8)
+    for start, end, span_id in answer_spans(text):
+        ids[start:end] = span_id
+    return ids
+
+
+def token_span_ids(text: str, offsets) -> np.ndarray:
+    """Span id per token from ``(start, end)`` character offsets into ``text``.
+
+    A token belongs to the span of its first non-space character; an all-space token is SPAN_OTHER.
+    """
+    chars = char_span_ids(text)
+    out = np.full(len(offsets), SPAN_OTHER, dtype=np.int8)
+    for i, (start, end) in enumerate(offsets):
+        for c in range(start, min(end, len(text))):
+            if not text[c].isspace():
+                out[i] = chars[c]
+                break
+    return out
+
+
+# ---------------------------------------------------------------- parsing
+@dataclass
+class ParsedAnswer:
+    trajectory: np.ndarray | None  # (6, 2) float64, BEV frame
+    meta_actions: list[tuple[str, str]] | None
+    reason: str | None  # why the trajectory could not be parsed; None when it was
+    format: str = "canonical"
+
+    @property
+    def ok(self) -> bool:
+        return self.trajectory is not None
+
+
+_NUM = r"[-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?"
+_PAIR_RE = re.compile(rf"\(\s*({_NUM})\s*,\s*({_NUM})\s*\)")
+_ACTION_PAIR_RE = re.compile(r"\[\s*['\"]([A-Z_]+)['\"]\s*,\s*['\"]([A-Z_]+)['\"]\s*\]")
+
+
+def _parse_trajectory(text: str) -> tuple[np.ndarray | None, str | None]:
+    at = text.find("3-second trajectory:")
+    if at < 0:
+        return None, "no '3-second trajectory:' header"
+    rest = text[at + len("3-second trajectory:"):]
+    m = re.match(r"\s*\[", rest)
+    if not m:
+        return None, "no '[' after the trajectory header"
+    close = rest.find("]", m.end())
+    if close < 0:
+        return None, "trajectory list is not closed with ']'"
+    body = rest[m.end():close]
+    pairs = _PAIR_RE.findall(body)
+    leftover = _PAIR_RE.sub("", body).replace(",", "").strip()
+    if leftover:
+        return None, f"unexpected text in the trajectory list: {leftover[:40]!r}"
+    if len(pairs) != 6:
+        return None, f"trajectory has {len(pairs)} waypoints, expected 6"
+    try:
+        traj = np.array([[float(x), float(y)] for x, y in pairs], dtype=np.float64)
+    except (ValueError, OverflowError):
+        return None, "trajectory holds a number that cannot be read"
+    if not np.isfinite(traj).all():
+        return None, "trajectory holds a non-finite number"
+    return traj, None
+
+
+def _parse_actions(text: str) -> list[tuple[str, str]] | None:
+    at = text.find("Correct action:")
+    if at < 0:
+        return None
+    rest = text[at + len("Correct action:"):]
+    m = re.match(r"\s*\[(.*?\]\s*)\]", rest, re.S)
+    if not m:
+        return None
+    pairs = _ACTION_PAIR_RE.findall(m.group(1))
+    if len(pairs) != 3 or any(a not in LATERAL or b not in LONGITUDINAL for a, b in pairs):
+        return None
+    return [(a, b) for a, b in pairs]
+
+
+def parse_answer(text: str) -> ParsedAnswer:
+    """Parse an answer. Never raises; on failure ``trajectory`` is None and ``reason`` says why."""
+    if not isinstance(text, str):
+        return ParsedAnswer(None, None, f"answer is {type(text).__name__}, not text")
+    traj, reason = _parse_trajectory(text)
+    return ParsedAnswer(traj, _parse_actions(text), reason)

@@ -1,0 +1,113 @@
+"""The backbone interface: what a VLM adapter plugin provides.
+
+A ``Backbone`` is a cheap spec object (registered at import time); heavy imports happen in its methods.
+Loading returns a :class:`LoadedBackbone`, which owns the model + processor and encodes samples.
+
+Messages use one generic format everywhere in llavida::
+
+    [{"role": "system"|"user"|"assistant", "content": [{"type": "text", "text": "..."}, {"type": "image"}, ...]}]
+
+Images are passed separately, in the order of the ``{"type": "image"}`` entries.
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from pydantic import BaseModel, ConfigDict
+
+PRESETS = ("test", "tiny")
+
+
+class BackboneOptions(BaseModel):
+    """Per-backbone load options; plugins subclass it. Listed by ``llavida plugins list --json``."""
+
+    model_config = ConfigDict(extra="forbid")
+    dtype: str = "float32"
+    trust_remote_code: bool = False  # never on by default (security)
+    tiler: str = "anyres_2x2_pool2"
+
+
+@dataclass(frozen=True)
+class ModuleKeys:
+    """Parameter-name prefixes (as in ``model.named_parameters()``) of the three parts of a VLM."""
+
+    vision: tuple[str, ...]
+    projector: tuple[str, ...]
+    language: tuple[str, ...]
+    lora_target: str = r".*language_model.*\.(q_proj|v_proj)"
+
+    def part_of(self, param_name: str) -> str | None:
+        for part in ("vision", "projector", "language"):
+            if any(param_name.startswith(p) for p in getattr(self, part)):
+                return part
+        return None
+
+
+@dataclass
+class Encoded:
+    """One encoded sample: model inputs (batch dim 1) plus per-token span ids.
+
+    ``span_ids`` uses :data:`llavida_core.answer.SPAN_*`: 0 for prompt and image tokens. ``labels`` is the
+    input ids with prompt positions set to -100 (present only when an answer was encoded).
+    """
+
+    inputs: dict[str, Any]
+    span_ids: Any = None
+    labels: Any = None
+    prompt_length: int = 0
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+class LoadedBackbone(abc.ABC):
+    """A model + processor pair built or loaded by a :class:`Backbone`."""
+
+    spec: "Backbone"
+    model: Any
+    processor: Any
+
+    @property
+    def tokenizer(self):
+        return getattr(self.processor, "tokenizer", self.processor)
+
+    @abc.abstractmethod
+    def encode(self, messages: list[dict], images: list, answer: str | None = None) -> Encoded:
+        """Encode a conversation. With ``answer``, the assistant turn is appended and labelled
+        (span ids aligned through image-token expansion); without it, the prompt ends with the
+        generation prompt, ready for ``generate``."""
+
+    @abc.abstractmethod
+    def collate(self, items: list[Encoded], *, padding_side: str = "right") -> dict[str, Any]:
+        """Pad encoded samples into one batch (``labels``/``span_ids`` included when present)."""
+
+    def save(self, directory) -> None:
+        self.model.save_pretrained(directory)
+        self.processor.save_pretrained(directory)
+
+
+class Backbone(abc.ABC):
+    """A backbone plugin: one small module per model family."""
+
+    name: ClassVar[str]
+    checkpoint: ClassVar[str]  # the paper's checkpoint (hub id)
+    template: ClassVar[str]  # name of its registered chat template
+    options: ClassVar[type[BackboneOptions]] = BackboneOptions
+    module_keys: ClassVar[ModuleKeys]
+
+    @abc.abstractmethod
+    def real_config(self) -> dict:
+        """The real-size architecture config (vendored JSON, no weights)."""
+
+    @abc.abstractmethod
+    def inspect(self) -> dict:
+        """Build the real architecture on the meta device; report parameters and token counts."""
+
+    @abc.abstractmethod
+    def load(self, source: str, options: BackboneOptions | None = None) -> LoadedBackbone:
+        """Load model + processor from a local directory or hub id (offline-safe, one clear error)."""
+
+    @abc.abstractmethod
+    def preset(self, name: str, *, seed: int = 0, options: BackboneOptions | None = None) -> LoadedBackbone:
+        """Build a preset (``test`` ~0.3 M parameters, ``tiny`` a few M) in code, tokenizer included."""

@@ -1,0 +1,16 @@
+"""Built-in plugin `core`: the image tilers and the `l2` reward."""
+
+from llavida_core.hookspecs import hookimpl
+from llavida_core.reward import L2Reward
+from llavida_core.tiler import IDENTITY_TILER, PAPER_TILER
+
+
+@hookimpl
+def register_tilers(register):
+    register(PAPER_TILER)
+    register(IDENTITY_TILER)
+
+
+@hookimpl
+def register_rewards(register):
+    register(L2Reward())

@@ -1,0 +1,49 @@
+# Manifest of the built-in plugins. tests/test_registry.py keeps it in agreement with the entry points
+# in pyproject.toml and with what each plugin registers. Defaults here are what the CLI and recipe use.
+plugins:
+  core:
+    module: llavida_plugins.builtin
+    provides:
+      - {kind: tiler, name: anyres_2x2_pool2}
+      - {kind: tiler, name: identity}
+      - {kind: reward, name: l2}
+  llava_next:
+    module: llavida_plugins.llava_next
+    provides:
+      - kind: backbone
+        name: llava_next
+        defaults:
+          checkpoint: llava-hf/llama3-llava-next-8b-hf
+          dtype: bfloat16
+          lr_llm: 5.0e-7
+          lr_vision: 5.0e-8
+          lr_projector: 5.0e-7
+          tiler: anyres_2x2_pool2
+  qwen25vl:
+    module: llavida_plugins.qwen25vl
+    provides:
+      - kind: backbone
+        name: qwen25vl
+        defaults:
+          checkpoint: Qwen/Qwen2.5-VL-7B-Instruct
+          dtype: bfloat16
+          lr_llm: 5.0e-7
+          lr_vision: 5.0e-8
+          lr_projector: 5.0e-7
+          tiler: anyres_2x2_pool2
+  internvl:
+    module: llavida_plugins.internvl
+    provides:
+      - kind: backbone
+        name: internvl
+        defaults:
+          checkpoint: OpenGVLab/InternVL3_5-8B-HF
+          dtype: bfloat16
+          lr_llm: 5.0e-7
+          lr_vision: 5.0e-8
+          lr_projector: 5.0e-7
+          tiler: anyres_2x2_pool2
+  perception_gt:
+    module: llavida_plugins.perception_gt
+    provides:
+      - {kind: perception, name: gt}
