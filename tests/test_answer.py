@@ -1,0 +1,77 @@
+"""The answer grammar: formatting, loss spans (DESIGN.md "Loss spans") and parsing round trips."""
+
+import numpy as np
+import pytest
+
+from llavida_core.answer import (
+    SPAN_META,
+    SPAN_OTHER,
+    SPAN_REASONING,
+    SPAN_TRAJECTORY,
+    answer_spans,
+    format_answer,
+    parse_answer,
+    token_span_ids,
+)
+
+TRAJ = np.array([[0.1, 4.5], [0.25, 9.0], [-0.4, 13.5], [1.0, 18.0], [1.5, 22.5], [2.0, 27.04]])
+ACTIONS = [("STRAIGHT", "MAINTAIN"), ("VEER_RIGHT", "MAINTAIN"), ("TURN_RIGHT", "DECELERATE")]
+
+
+def test_full_answer_matches_the_paper_layout():
+    text = format_answer(TRAJ, ACTIONS, prediction="car 1: [(1.00, 2.00)]", reasoning="A clear road.")
+    assert text == (
+        "<prediction> car 1: [(1.00, 2.00)] </prediction> <think> A clear road. </think>\n\n"
+        "### Correct action: [['STRAIGHT', 'MAINTAIN'], ['VEER_RIGHT', 'MAINTAIN'], ['TURN_RIGHT', 'DECELERATE']]\n\n"
+        "### 3-second trajectory: [(0.10, 4.50), (0.25, 9.00), (-0.40, 13.50), (1.00, 18.00), (1.50, 22.50), "
+        "(2.00, 27.04)]"
+    )
+
+
+def test_direct_answer_starts_with_the_trigger_and_negative_zero_is_zero():
+    text = format_answer(np.full((6, 2), -0.001), ACTIONS, direct=True)
+    assert text.startswith("### Correct action:")
+    assert "-0.00" not in text
+
+
+def test_round_trip_at_centimetre_precision():
+    parsed = parse_answer(format_answer(TRAJ, ACTIONS, reasoning="x"))
+    assert parsed.ok and parsed.reason is None
+    np.testing.assert_allclose(parsed.trajectory, np.round(TRAJ, 2))
+    assert parsed.meta_actions == ACTIONS
+
+
+def test_spans_cover_reasoning_actions_and_trajectory():
+    text = format_answer(TRAJ, ACTIONS, prediction="p", reasoning="r")
+    kinds = [(text[s:e], k) for s, e, k in answer_spans(text)]
+    assert kinds[0] == ("<prediction> p </prediction>", SPAN_REASONING)
+    assert kinds[1] == ("<think> r </think>", SPAN_REASONING)
+    assert kinds[2][1] == SPAN_META and kinds[2][0].startswith("[['STRAIGHT'") and kinds[2][0].endswith("]]")
+    assert kinds[3][1] == SPAN_TRAJECTORY and kinds[3][0].startswith("[(0.10") and kinds[3][0].endswith(")]")
+
+
+def test_a_token_takes_the_span_of_its_first_non_space_character():
+    text = "### Correct action: [['STRAIGHT', 'MAINTAIN'], ['STRAIGHT', 'MAINTAIN'], ['STRAIGHT', 'MAINTAIN']]"
+    bracket = text.index("[")
+    offsets = [(0, 3), (bracket - 1, bracket + 2), (bracket - 1, bracket), (len(text) - 1, len(text))]
+    ids = token_span_ids(text, offsets)
+    # "###" is a header (other); " [[" starts with a space but its first visible char is in the list.
+    assert ids.tolist() == [SPAN_OTHER, SPAN_META, SPAN_OTHER, SPAN_META]
+
+
+@pytest.mark.parametrize("text,reason", [
+    ("no trajectory here", "header"),
+    ("### 3-second trajectory: [(1, 2), (3, 4)]", "2 waypoints"),
+    ("### 3-second trajectory: (1, 2)", "'['"),
+    ("### 3-second trajectory: [(1, 2), (3, 4), (5, 6), (7, 8), (9, 10), (11, 12)", "closed"),
+    ("### 3-second trajectory: [(1, 2), (3, x), (5, 6), (7, 8), (9, 10), (11, 12)]", "unexpected"),
+])
+def test_unparsed_answers_say_why(text, reason):
+    parsed = parse_answer(text)
+    assert parsed.trajectory is None and reason in parsed.reason
+
+
+def test_the_first_trajectory_header_wins():
+    first = format_answer(TRAJ, ACTIONS, direct=True)
+    parsed = parse_answer(first + "\n### 3-second trajectory: [(9, 9)]")
+    np.testing.assert_allclose(parsed.trajectory, np.round(TRAJ, 2))
