@@ -26,6 +26,12 @@ LONGITUDINAL = ("REVERSE", "BRAKE_TO_STOP", "DECELERATE", "MAINTAIN", "ACCELERAT
 ACTION_HEADER = "### Correct action:"
 TRAJECTORY_HEADER = "### 3-second trajectory:"
 DIRECT_TRIGGER = ACTION_HEADER  # a direct-output answer starts with this header
+# Opt-in compact serialisation (never the default): one self-identifying line, actions as short codes,
+# waypoints as centimetre deltas from the previous waypoint (cumulative sums of rounded cm are exact).
+COMPACT_HEADER = "### traj-cm:"
+LATERAL_CODES = {"TURN_LEFT": "TL", "CHANGE_LANE_LEFT": "CL", "VEER_LEFT": "VL", "STRAIGHT": "S",
+                 "VEER_RIGHT": "VR", "CHANGE_LANE_RIGHT": "CR", "TURN_RIGHT": "TR"}
+LONGITUDINAL_CODES = {"REVERSE": "R", "BRAKE_TO_STOP": "B", "DECELERATE": "D", "MAINTAIN": "M", "ACCELERATE": "A"}
 
 # Span ids of answer tokens (DESIGN.md "Loss spans"). Prompt and image tokens are SPAN_PROMPT.
 SPAN_PROMPT, SPAN_OTHER, SPAN_REASONING, SPAN_META, SPAN_TRAJECTORY = 0, 1, 2, 3, 4
@@ -47,9 +53,20 @@ def format_actions(actions) -> str:
     return "[" + ", ".join(f"['{lat}', '{lon}']" for lat, lon in actions) + "]"
 
 
+def format_compact(trajectory, meta_actions) -> str:
+    """``### traj-cm: S M,S M,VL D;-5,483;...``: ~34 LLaMA-3 / ~49 Qwen tokens instead of ~101 / ~116."""
+    cm = np.rint(np.asarray(trajectory, dtype=np.float64).reshape(-1, 2) * 100).astype(np.int64)
+    deltas = np.diff(np.vstack([[0, 0], cm]), axis=0)
+    codes = ",".join(LATERAL_CODES[lat] + LONGITUDINAL_CODES[lon] for lat, lon in meta_actions)
+    return f"{COMPACT_HEADER} {codes};" + ";".join(f"{dx},{dy}" for dx, dy in deltas)
+
+
 def format_answer(trajectory, meta_actions, *, prediction: str | None = None, reasoning: str | None = None,
-                  direct: bool = False) -> str:
-    tail = f"{ACTION_HEADER} {format_actions(meta_actions)}\n\n{TRAJECTORY_HEADER} {format_trajectory(trajectory)}"
+                  direct: bool = False, compact: bool = False) -> str:
+    if compact:
+        tail = format_compact(trajectory, meta_actions)
+    else:
+        tail = f"{ACTION_HEADER} {format_actions(meta_actions)}\n\n{TRAJECTORY_HEADER} {format_trajectory(trajectory)}"
     if direct:
         return tail
     head = ""
@@ -79,6 +96,11 @@ def answer_spans(text: str) -> list[tuple[int, int, int]]:
         m = pattern.match(text, at + len(header))
         if m:
             spans.append((m.start(1), m.end(1), span_id))
+    at = text.find(COMPACT_HEADER)
+    if at >= 0:
+        m = re.compile(r"\s*([A-Z,]+);([-0-9,;]*)").match(text, at + len(COMPACT_HEADER))
+        if m:
+            spans += [(m.start(1), m.end(1), SPAN_META), (m.start(2), m.end(2), SPAN_TRAJECTORY)]
     return sorted(spans)
 
 
@@ -164,9 +186,36 @@ def _parse_actions(text: str) -> list[tuple[str, str]] | None:
     return [(a, b) for a, b in pairs]
 
 
+_LAT_FROM_CODE = {v: k for k, v in LATERAL_CODES.items()}
+_LON_FROM_CODE = {v: k for k, v in LONGITUDINAL_CODES.items()}
+_COMPACT_RE = re.compile(r"\s*([A-Z]{1,2}[RBDMA]),([A-Z]{1,2}[RBDMA]),([A-Z]{1,2}[RBDMA]);"
+                         r"((?:-?\d{1,6},-?\d{1,6};){5}-?\d{1,6},-?\d{1,6})(?![\d,;])")
+
+
+def _parse_compact(text: str) -> ParsedAnswer:
+    at = text.find(COMPACT_HEADER)
+    m = _COMPACT_RE.match(text, at + len(COMPACT_HEADER))
+    if not m:
+        return ParsedAnswer(None, None, "compact answer does not hold 3 action codes and 6 waypoints", "compact")
+    actions = []
+    for code in m.groups()[:3]:
+        lat, lon = _LAT_FROM_CODE.get(code[:-1]), _LON_FROM_CODE.get(code[-1])
+        if lat is None or lon is None:
+            actions = None
+            break
+        actions.append((lat, lon))
+    deltas = np.array([[int(v) for v in pair.split(",")] for pair in m.group(4).split(";")], dtype=np.int64)
+    return ParsedAnswer(np.cumsum(deltas, axis=0) / 100.0, actions, None, "compact")
+
+
 def parse_answer(text: str) -> ParsedAnswer:
-    """Parse an answer. Never raises; on failure ``trajectory`` is None and ``reason`` says why."""
+    """Parse an answer. Never raises; on failure ``trajectory`` is None and ``reason`` says why.
+
+    The canonical form wins when present; the compact form is read only when its own header is there.
+    """
     if not isinstance(text, str):
         return ParsedAnswer(None, None, f"answer is {type(text).__name__}, not text")
+    if "3-second trajectory:" not in text and COMPACT_HEADER in text:
+        return _parse_compact(text)
     traj, reason = _parse_trajectory(text)
     return ParsedAnswer(traj, _parse_actions(text), reason)

@@ -75,3 +75,18 @@ def test_the_first_trajectory_header_wins():
     first = format_answer(TRAJ, ACTIONS, direct=True)
     parsed = parse_answer(first + "\n### 3-second trajectory: [(9, 9)]")
     np.testing.assert_allclose(parsed.trajectory, np.round(TRAJ, 2))
+
+
+def test_compact_form_round_trips_at_centimetres_and_is_self_identifying():
+    text = format_answer(TRAJ, ACTIONS, compact=True, reasoning="r")
+    assert text.endswith("### traj-cm: SM,VRM,TRD;10,450;15,450;-65,450;140,450;50,450;50,454")
+    parsed = parse_answer(text)
+    assert parsed.format == "compact" and parsed.meta_actions == ACTIONS
+    np.testing.assert_allclose(parsed.trajectory, np.round(TRAJ, 2), atol=1e-9)
+    kinds = {k: text[s:e] for s, e, k in answer_spans(text)}
+    assert kinds[SPAN_META] == "SM,VRM,TRD" and kinds[SPAN_TRAJECTORY].startswith("10,450;")
+
+
+def test_compact_with_five_waypoints_is_unparsed():
+    parsed = parse_answer("### traj-cm: SM,SM,SM;1,2;1,2;1,2;1,2;1,2")
+    assert parsed.trajectory is None and "6 waypoints" in parsed.reason
