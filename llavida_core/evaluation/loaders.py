@@ -1,0 +1,90 @@
+"""Prediction files: the formats ``llavida evaluate`` reads, and the one shape rule applied to them.
+
+- JSON object ``{token: [[x, y]] * 6}`` (a string value is read as a raw answer);
+- JSONL of ``{"token", "trajectory"}`` or of raw answers ``{"token", "text"}``;
+- a pickle of ``{token: array}`` (Agent-Driver's ``pred_trajs_dict.pkl``), read only through
+  :mod:`llavida_core.evaluation.safe_pickle`.
+
+:func:`load_predictions` keeps the values as they are (arrays, lists or :class:`ParsedAnswer`); shapes are
+checked by :func:`coerce_prediction`, only for tokens the GT has, as the reference does.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from llavida_core.answer import ParsedAnswer, parse_answer
+from llavida_core.errors import UserError
+from llavida_core.evaluation.groundtruth import load_gt  # noqa: F401  (re-exported: one place to import from)
+from llavida_core.evaluation.safe_pickle import safe_load
+from llavida_core.io import read_json, read_jsonl
+
+ACCEPTED_SHAPES = ((6, 2), (12,), (1, 6, 2))
+
+
+def _from_rows(rows: list, path: Path) -> dict:
+    out: dict = {}
+    for lineno, row in enumerate(rows, 1):
+        if not isinstance(row, dict):
+            raise UserError(f"{path}: row {lineno} is not a JSON object")
+        token = row.get("token", row.get("sample_token"))
+        if not isinstance(token, str):
+            raise UserError(f"{path}: row {lineno} has no string field 'token'")
+        if token in out:
+            raise UserError(f"{path}: token {token} appears twice (row {lineno})")
+        if "trajectory" in row:
+            out[token] = row["trajectory"]
+        elif "text" in row:
+            out[token] = parse_answer(row["text"])
+        else:
+            raise UserError(f"{path}: row {lineno} (token {token}) has neither 'trajectory' nor 'text'")
+    return out
+
+
+def load_predictions(path) -> dict:
+    """Read a predictions file into ``{token: array-like | ParsedAnswer}``; the format is detected."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"predictions file not found: {path}")
+    with open(path, "rb") as f:
+        head = f.read(1)
+    if path.suffix in (".pkl", ".pickle") or head == b"\x80":
+        obj = safe_load(path, what="predictions file")
+        if not isinstance(obj, dict) or not all(isinstance(k, str) for k in obj):
+            raise UserError(f"{path}: expected a pickled dict of sample token -> (6, 2) array")
+        return obj
+    if path.suffix == ".jsonl":
+        return _from_rows(read_jsonl(path, "predictions file"), path)
+    try:
+        obj = read_json(path, "predictions file")
+    except UserError:
+        if path.suffix == ".json":
+            raise
+        return _from_rows(read_jsonl(path, "predictions file"), path)
+    if isinstance(obj, dict) and "token" in obj and ("trajectory" in obj or "text" in obj):
+        return _from_rows([obj], path)  # a one-line JSONL file
+    if not isinstance(obj, dict):
+        raise UserError(f"{path}: expected a JSON object of sample token -> [[x, y] x 6]")
+    return {k: parse_answer(v) if isinstance(v, str) else v for k, v in obj.items()}
+
+
+def coerce_prediction(token: str, value) -> tuple[np.ndarray | None, list | None, str | None]:
+    """``(trajectory (6, 2) float64 | None, meta_actions | None, reason | None)`` for one prediction.
+
+    A text answer that does not parse gives ``(None, None, reason)``; an array of a shape other than
+    (6, 2), (12,) or (1, 6, 2), or with non-finite numbers, is a UserError naming the token.
+    """
+    if isinstance(value, ParsedAnswer):
+        return value.trajectory, value.meta_actions, value.reason
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (ValueError, TypeError):
+        raise UserError(f"prediction for token {token} is not a numeric array") from None
+    if arr.shape not in ACCEPTED_SHAPES:
+        raise UserError(f"prediction for token {token} has shape {arr.shape}; expected (6, 2), (12,) or "
+                        f"(1, 6, 2)")
+    if not np.isfinite(arr).all():
+        raise UserError(f"prediction for token {token} holds a non-finite number")
+    return arr.reshape(6, 2), None, None

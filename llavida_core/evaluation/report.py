@@ -1,0 +1,295 @@
+"""``--report DIR``: a markdown report in the paper's Table 1 layout, per-step tables, and PNG plots.
+
+Plots: ``horizons.png`` (L2 and collision per horizon, both protocols), ``worst_bev.png`` (the worst samples
+by mean L2 in BEV: GT red, prediction green, occupancy of all six steps grey) and, given the dataset,
+``worst_front.png`` (the same trajectories drawn on the front camera image through its calibration).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from llavida_core.errors import UserError
+from llavida_core.evaluation.groundtruth import GroundTruth
+from llavida_core.evaluation.metrics import CELL0_CENTRE, GRID, HORIZONS, N_STEPS, PROTOCOLS, RESOLUTION
+from llavida_core.geometry import quat_to_rotmat
+from llavida_core.io import atomic_open, write_text
+
+PROTOCOL_TITLES = {"stp3": "ST-P3", "uniad": "UniAD"}
+
+# The BEV frame is LIDAR_TOP. Records carry camera calibrations only, so without a record field ``lidar``
+# ({sensor2ego_translation, sensor2ego_rotation}) the nominal nuScenes LIDAR_TOP mounting is used: 0.986 m
+# ahead of the ego origin, 1.840 m above the ground, rotated -90 deg about z (lidar +y = ego +x). BEV
+# points are drawn on the ground plane (ego z = 0), i.e. 1.84 m below the sensor.
+NOMINAL_LIDAR_TO_EGO = {"sensor2ego_translation": [0.985793, 0.0, 1.84019],
+                        "sensor2ego_rotation": [0.7071067811865476, 0.0, 0.0, -0.7071067811865476]}
+
+
+def _fmt(v) -> str:
+    return "—" if v is None else f"{v:.2f}"
+
+
+def _row(name: str, out: dict, protocols) -> str:
+    cells = [name]
+    for p in protocols:
+        block = out.get(p)
+        for metric in ("l2", "collision"):
+            for h in (*HORIZONS, "avg"):
+                cells.append(_fmt(block[metric][h]) if block else "—")
+    return "| " + " | ".join(cells) + " |"
+
+
+def markdown(out: dict, compare: dict[str, dict] | None = None, title: str = "Planning evaluation",
+             name: str = "model", evaluation=None) -> str:
+    """The report text. ``compare``: other OUT dicts (e.g. baselines) shown as extra rows of Table 1."""
+    protocols = [p for p in PROTOCOLS if p in out or any(p in o for o in (compare or {}).values())]
+    lines = [f"# {title}", ""]
+    head = ["Method"] + [f"{PROTOCOL_TITLES[p]} {m} {h}" for p in protocols
+                         for m in ("L2 (m)", "Col. (%)") for h in (*HORIZONS, "Avg")]
+    lines += ["Table 1 layout: per-horizon and averaged L2 (m) and collision rate (%), both protocols.", "",
+              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines.append(_row(f"**{name}**", out, protocols))
+    for other, o in (compare or {}).items():
+        lines.append(_row(other, o, protocols))
+    lines.append("")
+    for p in protocols:
+        block = out.get(p)
+        if not block:
+            continue
+        lines += [f"## {PROTOCOL_TITLES[p]} protocol, per step", "",
+                  (f"Samples: {block['num_samples']}; samples whose GT box collides at some step (their colliding "
+                   f"steps are not counted): {block['gt_collision_samples']}; occupancy: `{block['occupancy']}`."),
+                  "", "| step | t (s) | L2 (m) | box collision (%) | point collision (%) |", "|---|---|---|---|---|"]
+        ps = block["per_step"]
+        for t in range(N_STEPS):
+            lines.append(f"| {t} | {0.5 * (t + 1):.1f} | {ps['l2'][t]:.4f} | {100 * ps['box_collision'][t]:.3f} "
+                         f"| {100 * ps['point_collision'][t]:.3f} |")
+        lines.append("")
+    meta = out.get("meta_action")
+    if meta:
+        lines += ["## Meta-action accuracy (%)", "", f"Samples: {meta['num_samples']}.", "",
+                  "| type | per-interval 1s | 2s | 3s | cumulative 1s | 2s | 3s |", "|---|---|---|---|---|---|---|"]
+        for axis in ("lateral", "longitudinal"):
+            a = meta[axis]
+            cells = [f"{a['per_interval'][h]:.1f}" for h in HORIZONS] + [f"{a['cumulative'][h]:.1f}" for h in HORIZONS]
+            lines.append(f"| {axis} | " + " | ".join(cells) + " |")
+        lines.append("")
+    cov = out["coverage"]
+    lines += ["## Coverage", "",
+              (f"Complete: {'yes' if cov['complete'] else '**no** — scores cover only the usable predictions'}; "
+               f"missing: {cov['missing']}; unparsed: {cov['unparsed']}; prediction tokens not in the GT "
+               f"(ignored): {cov['extra_tokens']}."), ""]
+    if evaluation is not None and evaluation.unparsed_reasons:
+        lines += ["| unparsed token | reason |", "|---|---|"]
+        for token, reason in list(evaluation.unparsed_reasons.items())[:50]:
+            lines.append(f"| `{token}` | {reason} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------- plots
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    with atomic_open(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=110, metadata={"Software": None})
+
+
+def plot_horizons(out: dict, path: Path, compare: dict[str, dict] | None = None, name: str = "model") -> None:
+    plt = _pyplot()
+    protocols = [p for p in PROTOCOLS if p in out]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    x = np.arange(len(HORIZONS))
+    runs = {name: out, **(compare or {})}
+    width = 0.8 / max(1, len(runs) * len(protocols))
+    k = 0
+    for run, o in runs.items():
+        for p in protocols:
+            if p not in o:
+                continue
+            for ax, metric in zip(axes, ("l2", "collision")):
+                vals = [o[p][metric][h] for h in HORIZONS]
+                ax.bar(x + (k - (len(runs) * len(protocols) - 1) / 2) * width, vals, width,
+                       label=f"{run} · {PROTOCOL_TITLES[p]}")
+            k += 1
+    for ax, ylabel in zip(axes, ("L2 (m)", "collision (%)")):
+        ax.set_xticks(x, HORIZONS)
+        ax.set_xlabel("horizon")
+        ax.set_ylabel(ylabel)
+        ax.set_ylim(bottom=0)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("L2 and collision per horizon")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _occupancy_union_uniad(gt: GroundTruth, i: int) -> np.ndarray | None:
+    """Union of the six steps in the UniAD layout (rows forward, columns right)."""
+    if "uniad" in gt.occ:
+        return gt.dense_maps("uniad", i).any(axis=0)
+    if "stp3" in gt.occ:
+        return gt.dense_maps("stp3", i).any(axis=0)[::-1]
+    return None
+
+
+def worst_samples(evaluation, k: int = 4) -> list[int]:
+    """Positions (into ``evaluation.gt_index``) of the ``k`` samples with the largest mean L2."""
+    per = next(iter(evaluation.per_sample.values()))
+    score = per["l2"].mean(axis=1)
+    return [int(j) for j in np.argsort(-score, kind="stable")[:k]]
+
+
+def plot_worst_bev(evaluation, gt: GroundTruth, path: Path, k: int = 4) -> list[int]:
+    plt = _pyplot()
+    picks = worst_samples(evaluation, k)
+    fig, axes = plt.subplots(1, len(picks), figsize=(3.6 * len(picks), 4.2), squeeze=False)
+    edge = CELL0_CENTRE - RESOLUTION / 2
+    for ax, j in zip(axes[0], picks):
+        i = int(evaluation.gt_index[j])
+        occ = _occupancy_union_uniad(gt, i)
+        if occ is not None:
+            ax.imshow(occ, cmap="Greys", vmin=0, vmax=2, origin="lower", interpolation="nearest",
+                      extent=(edge, edge + GRID * RESOLUTION, edge, edge + GRID * RESOLUTION))
+        g, p = np.asarray(gt.traj[i], float), evaluation.pred[j]
+        valid = np.asarray(gt.traj_mask[i]).all(axis=-1) > 0
+        ax.plot(np.r_[0, g[valid, 0]], np.r_[0, g[valid, 1]], "o-", color="red", ms=3, label="GT")
+        ax.plot(np.r_[0, p[:, 0]], np.r_[0, p[:, 1]], "o-", color="green", ms=3, label="prediction")
+        ax.add_patch(plt.Rectangle((-0.925, -1.542), 1.85, 4.084, fill=False, color="black", lw=0.8))
+        pts = np.vstack([g[valid], p, [[0.0, 0.0]]])
+        lo, hi = pts.min(axis=0) - 8.0, pts.max(axis=0) + 8.0
+        half = max(hi - lo) / 2
+        mid = (lo + hi) / 2
+        ax.set_xlim(mid[0] - half, mid[0] + half)
+        ax.set_ylim(mid[1] - half, mid[1] + half)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x (m, right)")
+        ax.set_ylabel("y (m, forward)")
+        ax.set_title(f"{gt.tokens[i][:8]}…  L2 {evaluation.per_sample[next(iter(evaluation.per_sample))]['l2'][j].mean():.2f} m",
+                     fontsize=9)
+    axes[0][0].legend(fontsize=8, loc="lower right")
+    fig.suptitle("Worst samples by mean L2 (BEV; grey: occupancy of the six future steps)")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return picks
+
+
+# ---------------------------------------------------------------- camera projection
+def project_bev_to_image(points_bev, camera: dict, lidar: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (K, 2) of BEV ground points and whether each lies in front of the camera.
+
+    BEV (LIDAR_TOP, x right, y forward) -> ego via the lidar mounting, at ground height (ego z = 0) ->
+    camera via the inverse of ``sensor2ego`` -> pixels via ``intrinsics``.
+    """
+    lidar = lidar or NOMINAL_LIDAR_TO_EGO
+    pts = np.asarray(points_bev, dtype=np.float64).reshape(-1, 2)
+    r_l = quat_to_rotmat(lidar["sensor2ego_rotation"])
+    t_l = np.asarray(lidar["sensor2ego_translation"], dtype=np.float64)
+    lidar_pts = np.column_stack([pts, np.full(len(pts), -t_l[2])])  # the ground, below the sensor
+    ego = lidar_pts @ r_l.T + t_l
+    ego[:, 2] = 0.0
+    r_c = quat_to_rotmat(camera["sensor2ego_rotation"])
+    t_c = np.asarray(camera["sensor2ego_translation"], dtype=np.float64)
+    cam = (ego - t_c) @ r_c  # = R_c^T (p - t)
+    k = np.asarray(camera["intrinsics"], dtype=np.float64).reshape(3, 3)
+    front = cam[:, 2] > 0.5
+    uvw = cam @ k.T
+    uv = uvw[:, :2] / np.where(np.abs(uvw[:, 2:3]) < 1e-9, 1e-9, uvw[:, 2:3])
+    return uv, front
+
+
+def _dataset_records(dataset: Path, split: str, tokens: set[str]) -> dict[str, dict]:
+    from llavida_core.evaluation.baselines import read_records
+
+    return {r.get("sample_token"): r for r in read_records(dataset, split) if r.get("sample_token") in tokens}
+
+
+def plot_worst_front(evaluation, gt: GroundTruth, picks: list[int], dataset, split: str, path: Path) -> str | None:
+    """Draw GT and prediction on CAM_FRONT; returns a note when it cannot (no image, no calibration)."""
+    from PIL import Image
+
+    from llavida_core.io import read_json
+
+    dataset = Path(dataset)
+    meta_path = dataset / "metadata.json"
+    dataroot = Path(read_json(meta_path, "dataset metadata").get("dataroot", dataset)) if meta_path.is_file() \
+        else dataset
+    tokens = {gt.tokens[int(evaluation.gt_index[j])] for j in picks}
+    try:
+        records = _dataset_records(dataset, split, tokens)
+    except UserError as err:
+        return f"no camera view: {err}"
+    plt = _pyplot()
+    drawn = []
+    for j in picks:
+        token = gt.tokens[int(evaluation.gt_index[j])]
+        cam = (records.get(token) or {}).get("cameras", {}).get("CAM_FRONT")
+        if not cam or not (dataroot / str(cam.get("path", ""))).is_file():
+            continue
+        drawn.append((j, token, cam, records[token].get("lidar")))
+    if not drawn:
+        return f"no CAM_FRONT image found for the worst samples under {dataroot}"
+    fig, axes = plt.subplots(1, len(drawn), figsize=(5 * len(drawn), 3.4), squeeze=False)
+    for ax, (j, token, cam, lidar) in zip(axes[0], drawn):
+        i = int(evaluation.gt_index[j])
+        with Image.open(dataroot / cam["path"]) as im:
+            img = np.asarray(im.convert("RGB"))
+        ax.imshow(img)
+        valid = np.asarray(gt.traj_mask[i]).all(axis=-1) > 0
+        for pts, color in ((np.asarray(gt.traj[i], float)[valid], "red"), (evaluation.pred[j], "green")):
+            uv, front = project_bev_to_image(pts, cam, lidar)
+            ax.plot(uv[front, 0], uv[front, 1], "o-", color=color, ms=3)
+        ax.set_xlim(0, img.shape[1])
+        ax.set_ylim(img.shape[0], 0)
+        ax.set_title(f"{token[:8]}… (GT red, prediction green)", fontsize=9)
+        ax.axis("off")
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return None
+
+
+def write_report(out: dict, report_dir, evaluation=None, gt: GroundTruth | None = None, dataset=None,
+                 split: str = "val", compare: dict[str, dict] | None = None, name: str = "model",
+                 worst: int = 4) -> list[Path]:
+    """Write ``report.md`` and the plots into ``report_dir``; returns the files written.
+
+    The BEV and camera views need ``evaluation`` (from :func:`run_evaluation`) and ``gt``.
+    """
+    report_dir = Path(report_dir)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    written = [report_dir / "horizons.png"]
+    plot_horizons(out, written[0], compare, name)
+    notes = []
+    figures = ["![L2 and collision per horizon](horizons.png)"]
+    if evaluation is not None and gt is not None and len(evaluation.gt_index):
+        picks = plot_worst_bev(evaluation, gt, report_dir / "worst_bev.png", k=worst)
+        written.append(report_dir / "worst_bev.png")
+        figures.append("![Worst samples, BEV](worst_bev.png)")
+        if dataset is not None:
+            note = plot_worst_front(evaluation, gt, picks, dataset, split, report_dir / "worst_front.png")
+            if note:
+                notes.append(note)
+                print(f"warning: {note}", file=sys.stderr)
+            else:
+                written.append(report_dir / "worst_front.png")
+                figures.append("![Worst samples, front camera](worst_front.png)")
+    text = markdown(out, compare, name=name, evaluation=evaluation)
+    text += "\n## Figures\n\n" + "\n\n".join(figures) + "\n"
+    if notes:
+        text += "\n" + "\n".join(f"Note: {n}" for n in notes) + "\n"
+    write_text(report_dir / "report.md", text)
+    written.append(report_dir / "report.md")
+    return written
