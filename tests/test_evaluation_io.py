@@ -1,6 +1,7 @@
 """Prediction and GT files: the restricted unpickler, the community fixture, formats, the Agent-Driver round trip."""
 
 import json
+import os
 import pickle
 from pathlib import Path
 
@@ -34,7 +35,8 @@ def make_gt(n=5, seed=0, actions=False) -> GroundTruth:
     return gt
 
 
-@pytest.mark.skipif(not FIXTURE.is_file(), reason="the shared Agent-Driver fixture is not in this checkout")
+@pytest.mark.skipif(not FIXTURE.is_file() and not os.environ.get("CI"),
+                    reason="the shared Agent-Driver fixture is not beside this checkout (CI always has it)")
 def test_real_agentdriver_pickle_loads_through_the_restricted_loader():
     preds = load_predictions(FIXTURE)
     assert len(preds) == 6019
@@ -212,7 +214,8 @@ def test_npz_round_trip_and_errors(tmp_path):
         load_gt(tmp_path, "llavida", "bad")
 
 
-@pytest.mark.skipif(not FIXTURE.is_file(), reason="the shared Agent-Driver fixture is not in this checkout")
+@pytest.mark.skipif(not FIXTURE.is_file() and not os.environ.get("CI"),
+                    reason="the shared Agent-Driver fixture is not beside this checkout (CI always has it)")
 def test_cli_scores_the_real_pickle_against_agentdriver_gt(tmp_path, capsys):
     from llavida_core.cli import main
 
