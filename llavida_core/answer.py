@@ -115,15 +115,18 @@ def char_span_ids(text: str) -> np.ndarray:
 def token_span_ids(text: str, offsets) -> np.ndarray:
     """Span id per token from ``(start, end)`` character offsets into ``text``.
 
-    A token belongs to the span of its first non-space character; an all-space token is SPAN_OTHER.
+    A token belongs to the span of its first non-space character. An all-space token takes the span its
+    first character lies in: the space inside ``(0.31, 8.92)`` (its own token for Qwen's pre-tokenizer) is
+    trajectory, the one after a header is other.
     """
     chars = char_span_ids(text)
     out = np.full(len(offsets), SPAN_OTHER, dtype=np.int8)
     for i, (start, end) in enumerate(offsets):
-        for c in range(start, min(end, len(text))):
-            if not text[c].isspace():
-                out[i] = chars[c]
-                break
+        end = min(end, len(text))
+        if start >= end:
+            continue
+        visible = next((c for c in range(start, end) if not text[c].isspace()), start)
+        out[i] = chars[visible]
     return out
 
 

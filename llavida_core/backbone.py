@@ -40,10 +40,14 @@ class ModuleKeys:
     lora_target: str = r".*language_model.*\.(q_proj|v_proj)"
 
     def part_of(self, param_name: str) -> str | None:
+        """The part a parameter belongs to; the longest matching prefix wins (a projector may sit
+        inside the vision tower's namespace, as Qwen2.5-VL's ``model.visual.merger.``)."""
+        best, best_len = None, -1
         for part in ("vision", "projector", "language"):
-            if any(param_name.startswith(p) for p in getattr(self, part)):
-                return part
-        return None
+            for prefix in getattr(self, part):
+                if param_name.startswith(prefix) and len(prefix) > best_len:
+                    best, best_len = part, len(prefix)
+        return best
 
 
 @dataclass
@@ -64,7 +68,7 @@ class Encoded:
 class LoadedBackbone(abc.ABC):
     """A model + processor pair built or loaded by a :class:`Backbone`."""
 
-    spec: "Backbone"
+    spec: Backbone
     model: Any
     processor: Any
 

@@ -53,10 +53,13 @@ def test_spans_cover_reasoning_actions_and_trajectory():
 def test_a_token_takes_the_span_of_its_first_non_space_character():
     text = "### Correct action: [['STRAIGHT', 'MAINTAIN'], ['STRAIGHT', 'MAINTAIN'], ['STRAIGHT', 'MAINTAIN']]"
     bracket = text.index("[")
-    offsets = [(0, 3), (bracket - 1, bracket + 2), (bracket - 1, bracket), (len(text) - 1, len(text))]
+    inner = text.index(" ", bracket)
+    offsets = [(0, 3), (bracket - 1, bracket + 2), (bracket - 1, bracket), (len(text) - 1, len(text)),
+               (inner, inner + 1)]
     ids = token_span_ids(text, offsets)
-    # "###" is a header (other); " [[" starts with a space but its first visible char is in the list.
-    assert ids.tolist() == [SPAN_OTHER, SPAN_META, SPAN_OTHER, SPAN_META]
+    # "###" is a header (other); " [[" starts with a space but its first visible char is in the list;
+    # the lone space after the header is other, a lone space inside the list belongs to the list.
+    assert ids.tolist() == [SPAN_OTHER, SPAN_META, SPAN_OTHER, SPAN_META, SPAN_META]
 
 
 @pytest.mark.parametrize("text,reason", [

@@ -1,0 +1,245 @@
+"""Generic transformers-based backbone: what a plugin subclasses (see docs/writing-a-backbone-plugin.md).
+
+A plugin provides the model-specific pieces as small methods:
+
+- ``model_class()``             the transformers model class (import inside),
+- ``build_tokenizer(preset)``   a locally trained tokenizer with the real special tokens,
+- ``build_processor(tokenizer, preset, options)``  the real processor class around it,
+- ``preset_config(tokenizer, preset)``  a small config dict of the real architecture,
+- ``processor_kwargs(options)`` per-call processor settings the tiler maps to (resolution controls),
+- ``vision_tokens(config, image_hw, options)``  vision tokens one camera image yields,
+- class attributes ``name``, ``checkpoint``, ``template``, ``module_keys``, ``config_file``,
+  ``chat_template`` (a :class:`~llavida_core.template.ChatTemplate`), ``image_token``.
+
+Everything else (loading, presets, inspection, encoding with spans, collation, save) is shared here.
+"""
+
+from __future__ import annotations
+
+import abc
+from pathlib import Path
+from typing import Any, ClassVar
+
+from llavida_core.backbone import PRESETS, Backbone, BackboneOptions, Encoded, LoadedBackbone
+from llavida_core.backbones import encoding
+from llavida_core.backbones.loading import (
+    build_on_meta,
+    count_parameters,
+    hub_error,
+    resolve_source,
+    vendored_config,
+)
+from llavida_core.backbones.pooling import resolve_tiler
+from llavida_core.errors import UserError
+from llavida_core.io import read_json
+from llavida_core.template import ChatTemplate
+
+NUSCENES_IMAGE_HW = (900, 1600)  # nuScenes camera images, height x width
+SIX_VIEWS = ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
+
+
+class HFLoadedBackbone(LoadedBackbone):
+    """A transformers model + processor, encoding with :func:`encoding.encode_conversation`."""
+
+    def __init__(self, spec: HFBackbone, model, processor, options: BackboneOptions):
+        self.spec = spec
+        self.model = model
+        self.processor = processor
+        self.options = options
+
+    @property
+    def image_token(self) -> str:
+        return self.spec.image_token
+
+    @property
+    def pad_token_id(self) -> int:
+        tok = self.tokenizer
+        return tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
+
+    def processor_kwargs(self) -> dict:
+        return self.spec.processor_kwargs(self.options)
+
+    def encode(self, messages: list[dict], images: list, answer: str | None = None) -> Encoded:
+        return encoding.encode_conversation(self.processor, messages, images, answer, image_token=self.image_token,
+                                            processor_kwargs=self.processor_kwargs())
+
+    def collate(self, items: list[Encoded], *, padding_side: str = "right") -> dict[str, Any]:
+        return encoding.collate(items, pad_token_id=self.pad_token_id, padding_side=padding_side)
+
+    def render(self, messages: list[dict], *, add_generation_prompt: bool) -> str:
+        return encoding.render(self.processor, messages, add_generation_prompt=add_generation_prompt)
+
+    def generate(self, items: list[Encoded], **generate_kwargs) -> list[str]:
+        """Continue each encoded prompt; returns the decoded new text (special tokens dropped)."""
+        import torch
+
+        batch = encoding.model_inputs(self.collate(items, padding_side="left"))
+        batch.pop("labels", None)
+        generate_kwargs.setdefault("max_new_tokens", 64)
+        generate_kwargs.setdefault("pad_token_id", self.pad_token_id)
+        with torch.no_grad():
+            out = self.model.generate(**batch, **generate_kwargs)
+        new = out[:, batch["input_ids"].shape[1]:]
+        return self.tokenizer.batch_decode(new, skip_special_tokens=True)
+
+    def save(self, directory) -> None:
+        self.model.save_pretrained(directory)
+        self.processor.save_pretrained(directory)
+
+
+class HFBackbone(Backbone):
+    """Shared behaviour of the transformers backbones. Subclasses fill in the model-specific parts."""
+
+    config_file: ClassVar[str]  # vendored real-size config.json, inside the plugin package
+    config_package: ClassVar[str]  # the plugin package holding it
+    chat_template: ClassVar[ChatTemplate]
+    image_token: ClassVar[str]  # the placeholder the chat template writes per image
+    loaded_class: ClassVar[type[HFLoadedBackbone]] = HFLoadedBackbone
+    tiler: ClassVar[str] = "anyres_2x2_pool2"  # default tiler (the paper's)
+    preset_sizes: ClassVar[dict[str, dict]] = {}
+
+    # ------------------------------------------------------------ model-specific parts
+    @abc.abstractmethod
+    def model_class(self):
+        """The transformers model class."""
+
+    @abc.abstractmethod
+    def build_tokenizer(self, preset: str):
+        """A locally trained tokenizer carrying the real special tokens and chat template."""
+
+    @abc.abstractmethod
+    def build_processor(self, tokenizer, preset: str, options: BackboneOptions):
+        """The real processor class around ``tokenizer``."""
+
+    @abc.abstractmethod
+    def preset_config(self, tokenizer, preset: str) -> dict:
+        """Keyword arguments of the model's config class for a small preset."""
+
+    @abc.abstractmethod
+    def vision_tokens(self, config: dict, image_hw: tuple[int, int], options: BackboneOptions) -> dict:
+        """``{"vision_tokens": int, "placeholder_tokens": int}`` for one image of ``image_hw`` under the
+        real config: features fed to the LM, and the tokens its placeholder expands into (with wrappers)."""
+
+    def processor_kwargs(self, options: BackboneOptions) -> dict:
+        """Per-call processor settings (resolution controls the tiler maps to)."""
+        return {}
+
+    def prepare_processor(self, processor, options: BackboneOptions):
+        """Apply load options to a loaded processor (e.g. resolution budgets). Returns it."""
+        return processor
+
+    # ------------------------------------------------------------ shared
+    def real_config(self) -> dict:
+        return vendored_config(self.config_package, self.config_file)
+
+    def parse_options(self, options: BackboneOptions | dict | None) -> BackboneOptions:
+        if options is None:
+            return self.options()
+        if isinstance(options, dict):
+            from pydantic import ValidationError
+
+            try:
+                return self.options(**options)
+            except ValidationError as err:
+                first = err.errors()[0]
+                raise UserError(f"backbone {self.name} option {'.'.join(map(str, first['loc']))}: "
+                                f"{first['msg']}") from None
+        return options
+
+    def load(self, source: str, options: BackboneOptions | dict | None = None) -> HFLoadedBackbone:
+        options = self.parse_options(options)
+        resolve_tiler(options.tiler)
+        path, kwargs = resolve_source(source)  # before the heavy imports: a bad path fails in milliseconds
+
+        import torch
+        from transformers import AutoProcessor
+
+        self.check_model_type(path)
+        dtype = getattr(torch, options.dtype, None)
+        if not isinstance(dtype, torch.dtype):
+            raise UserError(f"backbone {self.name} option dtype: unknown torch dtype {options.dtype!r}")
+        try:
+            model = self.model_class().from_pretrained(path, dtype=dtype, trust_remote_code=options.trust_remote_code,
+                                                       **kwargs)
+            processor = AutoProcessor.from_pretrained(path, trust_remote_code=options.trust_remote_code, **kwargs)
+        except (OSError, ValueError) as err:
+            if isinstance(err, OSError) and kwargs.get("local_files_only") and not Path(path).is_dir():
+                raise hub_error(source, err) from None
+            raise UserError(f"could not load {source}: {str(err).strip().splitlines()[0]}") from None
+        model.eval()
+        return self.loaded_class(self, model, self.prepare_processor(processor, options), options)
+
+    def model_types(self) -> set[str]:
+        """``model_type`` values of checkpoints this backbone loads: the real one and its model class's."""
+        return {self.real_config()["model_type"], self.model_class().config_class.model_type}
+
+    def check_model_type(self, path: str) -> None:
+        config = Path(path) / "config.json"
+        if not config.is_file():
+            return  # a hub id: transformers reads it
+        model_type = read_json(config, "model config").get("model_type")
+        if model_type not in self.model_types():
+            raise UserError(f"{config}: model_type {model_type!r} is not a checkpoint of backbone {self.name} "
+                            f"(expected {' or '.join(sorted(map(repr, self.model_types())))})")
+
+    def preset(self, name: str, *, seed: int = 0, options: BackboneOptions | dict | None = None) -> HFLoadedBackbone:
+        import torch
+
+        if name not in PRESETS:
+            raise UserError(f"unknown preset {name!r} for backbone {self.name}; known: {', '.join(PRESETS)}")
+        options = self.parse_options(options)
+        resolve_tiler(options.tiler)
+        tokenizer = self.build_tokenizer(name)
+        tokenizer.chat_template = self.chat_template.jinja
+        processor = self.build_processor(tokenizer, name, options)
+        processor.chat_template = self.chat_template.jinja
+        config_cls = self.model_class().config_class
+        config = config_cls(**self.preset_config(tokenizer, name))
+        # Seed only the weight init, restoring the caller's RNG afterwards.
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            model = self.model_class()(config)
+        model.eval()
+        model.config.name_or_path = f"llavida-preset:{self.name}/{name}"
+        return self.loaded_class(self, model, processor, options)
+
+    def inspect(self) -> dict:
+        config = self.real_config()
+        model = build_on_meta(config, self.model_class())
+        options = self.options()
+        counts = self.vision_tokens(config, NUSCENES_IMAGE_HW, options)
+        text_tokens, method = self.prompt_text_tokens()
+        return {
+            "name": self.name,
+            "checkpoint": self.checkpoint,
+            "model_class": type(model).__name__,
+            "parameters": count_parameters(model),
+            "tiler": options.tiler,
+            "image_hw": list(NUSCENES_IMAGE_HW),
+            "vision_tokens_per_image": int(counts["vision_tokens"]),
+            "placeholder_tokens_per_image": int(counts["placeholder_tokens"]),
+            "prompt_text_tokens": text_tokens,
+            "prompt_text_tokens_method": method,
+            "prompt_tokens_six_views": text_tokens + 6 * int(counts["placeholder_tokens"]),
+        }
+
+    def prompt_text_tokens(self) -> tuple[int, str]:
+        """Text tokens of the appendix-B prompt with six image placeholders, rendered by the chat template.
+
+        Counted with the ``tiny`` preset's locally trained tokenizer (the real vocabularies are not shipped),
+        minus the six placeholders themselves: an over-estimate, since a 128k-150k vocabulary merges more.
+        """
+        from llavida_core.backbones.tokenizer import APPENDIX_B_PROMPT
+
+        tokenizer = self.build_tokenizer("tiny")
+        text = APPENDIX_B_PROMPT.format(
+            ego="speed 5.43 m/s, acceleration 0.12 m/s^2, yaw rate 0.01 rad/s, history [(0.00, -8.10), "
+                "(0.00, -6.08), (0.01, -4.05), (0.00, -2.03)], mission goal FORWARD",
+            perception="car at (3.52, 12.40) moving (0.00, 4.10) m/s, pedestrian at (-6.20, 8.75) moving "
+                       "(0.80, 0.00) m/s")
+        content = [{"type": "image"} for _ in SIX_VIEWS] + [{"type": "text", "text": text}]
+        rendered = self.chat_template.render([{"role": "user", "content": content}], add_generation_prompt=True)
+        n = len(tokenizer(rendered, add_special_tokens=False)["input_ids"]) - rendered.count(self.image_token)
+        return n, ("appendix-B prompt with an example ego state and two objects, six image placeholders, "
+                   "rendered with the chat template, tokenised by the tiny preset's local tokenizer "
+                   "(placeholders excluded; an over-estimate of the real vocabulary's count)")

@@ -1,0 +1,58 @@
+"""Tilers mapped onto token counts, and the 2x2 average pooling of a vision-token grid (paper §3.3).
+
+Token budget of a tiler, per camera image, when one view (a tile, or the base view, both at the tower's
+resolution) encodes to ``T`` patch tokens: every view — the ``rows x cols`` tiles *and* the base view —
+is average-pooled ``pool x pool`` (the llava_next plugin's reading of "each tile", see its docstring)::
+
+    tokens(image) = (rows * cols + base_view) * T / pool**2
+
+The paper's ``anyres_2x2_pool2`` gives ``5 * T / 4`` (LLaVA-NeXT 336 px, T = 576: 720, before the stock
+unpadding and row-newline tokens); ``identity`` gives ``T``. In pixels: a pooled 2x2 token of 14 px patches
+covers 28 x 28 px — exactly the density of Qwen2.5-VL's patch merger and InternVL's pixel shuffle, which is
+how those plugins map the same intent onto their native controls (see their docstrings).
+"""
+
+from __future__ import annotations
+
+import math
+
+from llavida_core.errors import unknown_name
+from llavida_core.tiler import IDENTITY_TILER, PAPER_TILER, Tiler
+
+BUILTIN_TILERS = {t.name: t for t in (PAPER_TILER, IDENTITY_TILER)}
+
+
+def resolve_tiler(tiler: str | Tiler) -> Tiler:
+    """A tiler by name (the built-in ones), or the object itself."""
+    if isinstance(tiler, Tiler):
+        return tiler
+    if tiler not in BUILTIN_TILERS:
+        raise unknown_name("tiler", tiler, BUILTIN_TILERS)
+    return BUILTIN_TILERS[tiler]
+
+
+def tiler_token_budget(tiler: Tiler, view_tokens: int) -> int:
+    """Vision tokens one image yields under ``tiler`` when one view encodes to ``view_tokens`` patch tokens."""
+    return tiler.num_views * view_tokens // (tiler.pool ** 2)
+
+
+def pooled_grid(height: int, width: int, pool: int) -> tuple[int, int]:
+    """Grid size after ``pool x pool`` average pooling (ceil mode: a partial window still yields a token)."""
+    return math.ceil(height / pool), math.ceil(width / pool)
+
+
+def avg_pool_grid(features, height: int, width: int, pool: int):
+    """Average-pool a flat token sequence laid out as a ``height x width`` grid.
+
+    ``features``: ``(..., height * width, dim)`` → ``(..., ceil(h/pool) * ceil(w/pool), dim)``. Ceil mode
+    with ``count_include_pad=False`` so a border window averages only real tokens.
+    """
+    import torch.nn.functional as F
+
+    if pool == 1:
+        return features
+    lead = features.shape[:-2]
+    dim = features.shape[-1]
+    grid = features.reshape(-1, height, width, dim).permute(0, 3, 1, 2)
+    pooled = F.avg_pool2d(grid, kernel_size=pool, stride=pool, ceil_mode=True, count_include_pad=False)
+    return pooled.permute(0, 2, 3, 1).reshape(*lead, -1, dim)
