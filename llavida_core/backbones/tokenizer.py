@@ -144,3 +144,17 @@ def _train(corpus: list[str], vocab_size: int, split_regex: str):
     model = json.loads(tok.to_str())["model"]
     merges = [tuple(m.split(" ", 1)) if isinstance(m, str) else tuple(m) for m in model["merges"]]
     return dict(model["vocab"]), merges
+
+
+def qwen2_tokenizer(size: dict, *, extra_special_tokens: dict, special_tokens, chat_template: str):
+    """A ``Qwen2Tokenizer`` (the real class of Qwen2.5-VL and InternVL-3.5's Qwen3 LM) over a locally trained
+    BPE, with ChatML's end/pad tokens, the model's own special tokens and its chat template."""
+    from tokenizers import AddedToken
+    from transformers import Qwen2Tokenizer
+
+    vocab, merges = train_bpe(size["vocab"], split_regex=QWEN2_SPLIT_REGEX, corpus_size=size["corpus"])
+    tok = Qwen2Tokenizer(vocab=dict(vocab), merges=list(merges), unk_token=None, eos_token="<|im_end|>",
+                         pad_token="<|endoftext|>", extra_special_tokens=dict(extra_special_tokens))
+    tok.add_tokens([AddedToken(t, special=True) for t in special_tokens])
+    tok.chat_template = chat_template
+    return tok

@@ -23,7 +23,7 @@ from __future__ import annotations
 from llavida_core.backbone import BackboneOptions, ModuleKeys
 from llavida_core.backbones.base import HFBackbone
 from llavida_core.backbones.pooling import resolve_tiler
-from llavida_core.backbones.tokenizer import QWEN2_SPLIT_REGEX, train_bpe
+from llavida_core.backbones.tokenizer import qwen2_tokenizer
 from llavida_core.template import ChatTemplate
 
 SPECIAL_TOKENS = (
@@ -142,27 +142,14 @@ class InternVL(HFBackbone):
 
     # ------------------------------------------------------------ presets
     def build_tokenizer(self, preset: str):
-        from tokenizers import AddedToken
-        from transformers import Qwen2Tokenizer
-
-        size = PRESETS[preset]
-        vocab, merges = train_bpe(size["vocab"], split_regex=QWEN2_SPLIT_REGEX, corpus_size=size["corpus"])
-        tok = Qwen2Tokenizer(
-            vocab=dict(vocab),
-            merges=list(merges),
-            unk_token=None,
-            eos_token="<|im_end|>",
-            pad_token="<|endoftext|>",
-            extra_special_tokens={
-                "start_image_token": "<img>",
-                "end_image_token": "</img>",
-                "context_image_token": "<IMG_CONTEXT>",
-                "video_token": "<video>",
-            },
-        )
-        tok.add_tokens([AddedToken(t, special=True) for t in SPECIAL_TOKENS])
-        tok.chat_template = self.chat_template.jinja
-        return tok
+        special = {
+            "start_image_token": "<img>",
+            "end_image_token": "</img>",
+            "context_image_token": "<IMG_CONTEXT>",
+            "video_token": "<video>",
+        }
+        return qwen2_tokenizer(PRESETS[preset], extra_special_tokens=special, special_tokens=SPECIAL_TOKENS,
+                               chat_template=self.chat_template.jinja)
 
     def build_processor(self, tokenizer, preset: str, options: BackboneOptions):
         from transformers import GotOcr2ImageProcessor, InternVLProcessor, InternVLVideoProcessor

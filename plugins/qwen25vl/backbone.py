@@ -25,7 +25,7 @@ from __future__ import annotations
 from llavida_core.backbone import BackboneOptions, ModuleKeys
 from llavida_core.backbones.base import HFBackbone
 from llavida_core.backbones.pooling import resolve_tiler, tiler_token_budget
-from llavida_core.backbones.tokenizer import QWEN2_SPLIT_REGEX, train_bpe
+from llavida_core.backbones.tokenizer import qwen2_tokenizer
 from llavida_core.template import ChatTemplate
 
 PATCH_PIXELS = 14
@@ -152,27 +152,14 @@ class Qwen25VL(HFBackbone):
 
     # ------------------------------------------------------------ presets
     def build_tokenizer(self, preset: str):
-        from tokenizers import AddedToken
-        from transformers import Qwen2Tokenizer
-
-        size = PRESETS[preset]
-        vocab, merges = train_bpe(size["vocab"], split_regex=QWEN2_SPLIT_REGEX, corpus_size=size["corpus"])
-        tok = Qwen2Tokenizer(
-            vocab=dict(vocab),
-            merges=list(merges),
-            unk_token=None,
-            eos_token="<|im_end|>",
-            pad_token="<|endoftext|>",
-            extra_special_tokens={
-                "image_token": "<|image_pad|>",
-                "video_token": "<|video_pad|>",
-                "vision_bos_token": "<|vision_start|>",
-                "vision_eos_token": "<|vision_end|>",
-            },
-        )
-        tok.add_tokens([AddedToken(t, special=True) for t in SPECIAL_TOKENS])
-        tok.chat_template = self.chat_template.jinja
-        return tok
+        special = {
+            "image_token": "<|image_pad|>",
+            "video_token": "<|video_pad|>",
+            "vision_bos_token": "<|vision_start|>",
+            "vision_eos_token": "<|vision_end|>",
+        }
+        return qwen2_tokenizer(PRESETS[preset], extra_special_tokens=special, special_tokens=SPECIAL_TOKENS,
+                               chat_template=self.chat_template.jinja)
 
     def build_processor(self, tokenizer, preset: str, options: QwenOptions):
         from transformers import Qwen2_5_VLProcessor, Qwen2VLImageProcessor
