@@ -1,0 +1,434 @@
+"""``build_dataset``: nuScenes -> NuScenes-TP (DS/metadata.json, DS/records/<split>/<scene>.jsonl, DS/gt/<split>.npz).
+
+Per keyframe, only what the ego knows then goes into the prompt (ego state, 2 s history, key objects, cameras);
+labels (3 s future with masks, meta-actions, object futures, occupancy) come from the tables.
+
+Reliability: each scene's records and GT arrays are written atomically; a complete scene (its marker under
+``DS/.cache/scenes``) is skipped on rerun, so an interrupted build resumes; nothing time- or order-dependent is
+written, so two builds of the same input are byte-identical.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from llavida_core.data import occupancy as occ
+from llavida_core.data.ego import CanPoses, ego_future, ego_history, mission_goal
+from llavida_core.data.meta_actions import MetaActionConfig, meta_actions
+from llavida_core.data.npz import save_arrays, write_npz
+from llavida_core.data.nuscenes_reader import CAMERAS, NuScenesReader, SceneData
+from llavida_core.data.objects import _r, object_record, occupancy_boxes
+from llavida_core.data.reasoning import (
+    Annotator,
+    AnnotatorInput,
+    AnnotatorStats,
+    OpenAIAnnotator,
+    OpenAIOptions,
+    TemplateAnnotator,
+)
+from llavida_core.errors import UserError
+from llavida_core.geometry import yaw_from_quat
+from llavida_core.io import read_json, write_json, write_jsonl
+from llavida_core.perception import DEFAULT_KAPPA_S, DEFAULT_L0_M, select_key_objects, selection_radius
+from llavida_core.prompts import Ablations, PromptOptions, conversation, ego_text, prediction_text
+
+SCHEMA_VERSION = 1
+SPLITS = ("train", "val")
+
+
+class BuildOptions(BaseModel):
+    """Every option of a build; all of it is recorded in DS/metadata.json."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    layout: Literal["paper", "schema_first"] = "paper"
+    views: Literal["all", "front"] = "all"
+    direct_ratio: float = Field(0.0, ge=0.0, le=1.0)  # share of direct-output samples
+    seed: int = 0  # of the per-sample direct choice
+    ablations: Ablations = Ablations()
+    prompt_variant: Literal["default", "paper_verbatim"] = "default"
+    object_history: bool = False  # 2 s object histories in the perception string
+    perception: str = "gt"
+    l0: float = DEFAULT_L0_M
+    kappa: float = DEFAULT_KAPPA_S
+    max_objects: int | None = None
+    all_categories: bool = False  # objects of every category, not only the ten detection classes
+    thresholds: MetaActionConfig = MetaActionConfig()
+    mission_threshold_m: float = 2.0
+    annotator: Literal["template", "openai"] = "template"
+    openai: OpenAIOptions = OpenAIOptions()
+    on_rejected: Literal["drop", "direct", "keep"] = "drop"
+    drop_incomplete_train: bool = True  # train keeps only keyframes with the full 3 s future
+    check_images: bool = True
+
+    def prompt_options(self) -> PromptOptions:
+        return PromptOptions(layout=self.layout, views=self.views, variant=self.prompt_variant,
+                             ablations=self.ablations, object_history=self.object_history)
+
+
+def is_direct(sample_token: str, seed: int, ratio: float) -> bool:
+    """Deterministic per-sample choice of the direct-output form (hash of token + seed)."""
+    if ratio <= 0:
+        return False
+    digest = hashlib.sha256(f"{seed}:{sample_token}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") / 2.0 ** 64 < ratio
+
+
+@dataclass
+class PerceptionContext:
+    """What a perception provider gets: the scene being built and the build options."""
+
+    scene: SceneData
+    reader: NuScenesReader
+    options: BuildOptions
+
+    def index_of(self, sample_token: str) -> int:
+        return self.scene.index_of(sample_token)
+
+    @property
+    def nusc(self):
+        """The devkit handle (providers that read the tables themselves, e.g. ``bevformer``)."""
+        return self.reader.nusc
+
+
+@dataclass
+class SplitStats:
+    keyframes: int = 0
+    records: int = 0
+    dropped_incomplete: int = 0
+    dropped_rejected: int = 0
+    rejected_as_direct: int = 0
+    rejected_kept: int = 0
+    direct: int = 0
+
+    def add(self, other: SplitStats) -> None:
+        for k in vars(self):
+            setattr(self, k, getattr(self, k) + getattr(other, k))
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+
+    def add(self, stage: str, t0: float) -> float:
+        now = time.perf_counter()
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + now - t0
+        return now
+
+
+def _make_annotator(options: BuildOptions, output: Path) -> Annotator:
+    if options.annotator == "template":
+        return TemplateAnnotator()
+    return OpenAIAnnotator(options.openai, output / ".cache" / "annotator")
+
+
+def _perception(options: BuildOptions, registry):
+    name, _, arg = options.perception.partition(":")
+    provider = registry.perception(name)
+    if arg:
+        configure = getattr(provider, "with_source", None)
+        if configure is None:
+            raise UserError(f"perception provider {name!r} takes no source (got {options.perception!r})")
+        provider = configure(arg)
+    return provider
+
+
+def _fingerprint(dataroot: Path, version: str, split: str, options: BuildOptions) -> str:
+    blob = json.dumps({"schema": SCHEMA_VERSION, "dataroot": str(dataroot), "version": version, "split": split,
+                       "options": options.model_dump(mode="json")}, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _prepare_output(output: Path, fingerprint: str, overwrite: bool) -> None:
+    state = output / ".cache" / "build.json"
+    if state.is_file():
+        old = read_json(state, "build state").get("fingerprint")
+        if old != fingerprint:
+            if not overwrite:
+                raise UserError(f"{output} holds a build with other inputs or options; pass --overwrite "
+                                f"(or choose another --output)")
+            for sub in ("records", "gt", ".cache/scenes"):
+                shutil.rmtree(output / sub, ignore_errors=True)
+            (output / "metadata.json").unlink(missing_ok=True)
+    elif output.exists() and any(output.iterdir()) and not overwrite:
+        raise UserError(f"output folder is not empty and holds no build: {output}")
+    write_json(state, {"fingerprint": fingerprint})
+
+
+# ---------------------------------------------------------------- one scene
+def _scene_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions, provider, annotator: Annotator,
+                   timer: _Timer) -> tuple[list[dict], dict[str, np.ndarray], SplitStats]:
+    t0 = time.perf_counter()
+    prompt_opts = options.prompt_options()
+    ctx = PerceptionContext(sd, reader, options)
+    kfs = sd.keyframes
+    n_kf = len(kfs)
+    l2g = sd.lidar2global
+    t_kf = np.array([k.timestamp for k in kfs], dtype=np.float64) * 1e-6
+    yaw_kf = yaw_from_quat(np.array([k.ego_pose["rotation"] for k in kfs], dtype=np.float64))
+    pos_kf = np.array([k.ego_pose["translation"][:2] for k in kfs], dtype=np.float64)
+    speed_kf = np.array([sd.poses.speed(t) for t in t_kf])
+    stats = SplitStats(keyframes=n_kf)
+    records, kept = [], []
+    for i, kf in enumerate(kfs):
+        fut, fut_mask = ego_future(l2g, i)
+        if sd.split == "train" and options.drop_incomplete_train and fut_mask.min() == 0:
+            stats.dropped_incomplete += 1
+            continue
+        hist, hist_mask = ego_history(l2g, i)
+        goal = mission_goal(fut, fut_mask, options.mission_threshold_m)
+        if isinstance(sd.can, CanPoses):
+            speed, acc, yaw_rate = sd.can.state(kf.timestamp)
+            source = "can_bus"
+        else:
+            t = t_kf[i]
+            speed, acc, yaw_rate, source = sd.poses.speed(t), sd.poses.acceleration(t), sd.poses.yaw_rate(t), "poses"
+        n_valid = min(7, n_kf - i)
+        pad = np.arange(i, i + 7).clip(max=n_kf - 1)
+        per, cum, m_mask = meta_actions(yaw_kf[pad], speed_kf[pad], pos_kf[pad], n_valid, options.thresholds)
+        objs = provider.objects(ctx, kf.token)
+        key = select_key_objects(objs, speed, l0=options.l0, kappa=options.kappa, max_objects=options.max_objects)
+        if options.check_images:
+            for ch in CAMERAS:
+                reader.check_image(kf.cameras[ch]["path"])
+        rec: dict[str, Any] = {
+            "sample_token": kf.token, "scene_token": sd.token, "scene_name": sd.name, "split": sd.split,
+            "timestamp": kf.timestamp,
+            "ego": {"speed_mps": _r(speed), "acceleration_mps2": _r(acc), "yaw_rate_radps": _r(yaw_rate),
+                    "heading_global_rad": _r(yaw_kf[i]), "mission_goal": goal, "state_source": source},
+            "ego_history": _r(hist), "ego_history_mask": _r(hist_mask, 1),
+            "ego_future": _r(fut), "ego_future_mask": _r(fut_mask, 1),
+            "meta_actions": per, "meta_actions_cumulative": cum, "meta_actions_mask": m_mask,
+            "key_object_radius_m": _r(selection_radius(speed, options.l0, options.kappa), 4),
+            "objects": [object_record(o) for o in key],
+            "cameras": {ch: kf.cameras[ch] for ch in CAMERAS},
+        }
+        records.append(rec)
+        kept.append(i)
+    t0 = timer.add("extraction", t0)
+
+    # occupancy of the kept keyframes: one rasterisation per map kind for the whole scene
+    gt = {"tokens": np.array([r["sample_token"] for r in records]),
+          "traj": np.array([r["ego_future"] for r in records], dtype=np.float32).reshape(-1, 6, 2),
+          "traj_mask": np.array([r["ego_future_mask"] for r in records], dtype=np.float32).reshape(-1, 6, 2),
+          "meta_actions": np.array([r["meta_actions"] for r in records], dtype="<U17").reshape(-1, 3, 2),
+          "meta_actions_cumulative": np.array([r["meta_actions_cumulative"] for r in records],
+                                              dtype="<U17").reshape(-1, 3, 2)}
+    for kind, prefixes in (("occ_uniad", occ.UNIAD_PREFIXES), ("occ_stp3", occ.STP3_PREFIXES)):
+        parts = [occupancy_boxes(sd, i, prefixes) for i in kept]
+        if parts:
+            map_index = np.concatenate([n * 6 + p[0] for n, p in enumerate(parts)])
+            boxes = [np.concatenate([p[k] for p in parts]) for k in range(1, 5)]
+        else:
+            map_index, boxes = np.zeros(0, dtype=np.int64), [np.zeros((0, 2))] + [np.zeros(0)] * 3
+        maps = occ.rasterise(map_index, *boxes, n_maps=6 * len(kept)).reshape(len(kept), 6, occ.GRID, occ.GRID)
+        if kind == "occ_stp3":
+            maps = occ.to_stp3_layout(maps)
+        gt[kind] = occ.pack(maps)
+    t0 = timer.add("occupancy", t0)
+
+    # reasoning and the rendered conversation
+    out = []
+    for rec in records:
+        inp = AnnotatorInput(
+            sample_token=rec["sample_token"], ego=rec["ego"], ego_text=ego_text(rec), objects=rec["objects"],
+            meta_actions=rec["meta_actions"], meta_actions_cumulative=rec["meta_actions_cumulative"],
+            images={v: str(reader.dataroot / rec["cameras"][v]["path"]) for v in CAMERAS},
+            scene_description=sd.description, location=sd.location, selection_radius_m=rec["key_object_radius_m"],
+            x_right_positive=options.prompt_variant != "paper_verbatim")
+        reasoning = annotator.annotate(inp)
+        direct = is_direct(rec["sample_token"], options.seed, options.direct_ratio)
+        if not reasoning.accepted:
+            policy = options.on_rejected
+            if policy == "drop" and sd.split == "train":
+                stats.dropped_rejected += 1
+                continue
+            if policy == "keep":
+                stats.rejected_kept += 1
+            else:  # "direct", or "drop" on val (the evaluation GT keeps every keyframe)
+                stats.rejected_as_direct += 1
+                direct = True
+        prediction = prediction_text(rec["objects"]) if provider.provides_future else None
+        rec["reasoning"] = reasoning.as_record(prediction)
+        rec["direct"] = direct
+        stats.direct += direct
+        rec["conversations"] = conversation(rec, prompt_opts)
+        out.append(rec)
+    if len(out) != len(records):  # rejected samples dropped: keep the GT arrays aligned with the records
+        keep_tokens = {r["sample_token"] for r in out}
+        sel = np.array([t in keep_tokens for t in gt["tokens"]], dtype=bool)
+        gt = {k: v[sel] for k, v in gt.items()}
+    stats.records = len(out)
+    timer.add("rendering", t0)
+    return out, gt, stats
+
+
+# ---------------------------------------------------------------- the build
+GT_MEMBERS = (("traj", np.float32, (6, 2)), ("traj_mask", np.float32, (6, 2)),
+              ("occ_uniad", np.uint8, (6, occ.GRID, occ.GRID // 8)), ("occ_stp3", np.uint8, (6, occ.GRID, occ.GRID // 8)),
+              ("meta_actions", "<U17", (3, 2)), ("meta_actions_cumulative", "<U17", (3, 2)))
+
+
+def _assemble_gt(path: Path, scene_files: list[Path]) -> int:
+    """Stream the per-scene GT caches into one ``gt/<split>.npz`` (never all maps in memory)."""
+    tokens = [np.load(f)["tokens"] for f in scene_files]
+    n = int(sum(len(t) for t in tokens))
+    width = max([1] + [int(t.dtype.itemsize // 4) for t in tokens if len(t)])
+    members = [("tokens", f"<U{width}", (n,), tokens)]
+    def chunks(name: str):
+        for f in scene_files:
+            with np.load(f) as data:
+                yield data[name]
+
+    for name, dtype, shape in GT_MEMBERS:
+        members.append((name, dtype, (n, *shape), chunks(name)))
+    write_npz(path, members)
+    return n
+
+
+@dataclass
+class _Job:
+    """Everything a scene build needs (inherited by forked workers)."""
+
+    reader: NuScenesReader
+    options: BuildOptions
+    provider: Any
+    annotator: Annotator
+    output: Path
+
+
+_JOB: _Job | None = None  # set before forking workers
+
+
+def _paths(output: Path, sp: str, name: str) -> tuple[Path, Path]:
+    return output / ".cache" / "scenes" / sp / f"{name}.json", output / "records" / sp / f"{name}.jsonl"
+
+
+def _build_scene(item: tuple[str, dict]) -> dict:
+    """Build and write one scene; returns its per-stage seconds. Runs in the main process or a worker."""
+    sp, scene = item
+    job = _JOB
+    timer = _Timer()
+    marker, rec_file = _paths(job.output, sp, scene["name"])
+    t1 = time.perf_counter()
+    sd = job.reader.scene_data(scene, sp)
+    timer.add("extraction", t1)
+    before = AnnotatorStats(**vars(job.annotator.stats))
+    records, gt, stats = _scene_records(sd, job.reader, job.options, job.provider, job.annotator, timer)
+    t1 = time.perf_counter()
+    write_jsonl(rec_file, records)
+    save_arrays(marker.with_suffix(".npz"), gt)
+    delta = AnnotatorStats(**{k: getattr(job.annotator.stats, k) - getattr(before, k) for k in vars(before)})
+    write_json(marker, {"stats": vars(stats), "annotator": vars(delta)})  # written last: the scene is complete
+    timer.add("writing", t1)
+    return timer.seconds
+
+
+def build_dataset(dataroot, version: str, output, *, split: str = "all", options: BuildOptions | None = None,
+                  overwrite: bool = False, registry=None, progress: bool = True, workers: int = 1) -> dict:
+    """Build NuScenes-TP under ``output``; returns a summary (counts, per-stage seconds, annotator requests).
+
+    ``workers`` > 1 builds scenes in forked processes (the output does not depend on it); stage seconds are then
+    summed over workers (CPU-side), ``wall_s`` is the elapsed time.
+    """
+    global _JOB
+    options = options or BuildOptions()
+    if split not in ("all", *SPLITS):
+        raise UserError(f"--split must be train, val or all, not {split!r}")
+    if workers < 1:
+        raise UserError(f"--workers must be at least 1, got {workers}")
+    timer = _Timer()
+    t_start = t0 = time.perf_counter()
+    output = Path(output).resolve()
+    if registry is None:
+        from llavida_core.plugins import load_registry
+
+        registry = load_registry()
+    provider = _perception(options, registry)
+    reader = NuScenesReader(dataroot, version)
+    splits = reader.scene_splits()
+    timer.add("table_load", t0)
+    _prepare_output(output, _fingerprint(reader.dataroot, version, split, options), overwrite)
+    if options.annotator == "openai" and workers > 1:  # the rate limit is per process: share it out
+        options = options.model_copy(update={"openai": options.openai.model_copy(
+            update={"requests_per_minute": options.openai.requests_per_minute / workers})})
+    annotator = _make_annotator(options, output)
+    selected = list(SPLITS) if split == "all" else [split]
+    work = [(sp, scene) for sp in selected for scene in splits[sp]]
+    todo = [(sp, sc) for sp, sc in work if not all(p.is_file() for p in _paths(output, sp, sc["name"]))]
+    from tqdm import tqdm
+
+    _JOB = _Job(reader, options, provider, annotator, output)
+    bar = tqdm(total=len(todo), desc="scenes", unit="scene", disable=None if progress else True)
+    pool = None
+    try:
+        if workers == 1 or len(todo) <= 1:
+            results = map(_build_scene, todo)
+        else:
+            import multiprocessing
+
+            pool = multiprocessing.get_context("fork").Pool(min(workers, len(todo)))
+            results = pool.imap_unordered(_build_scene, todo)
+        for seconds in results:
+            for stage, sec in seconds.items():
+                timer.seconds[stage] = timer.seconds.get(stage, 0.0) + sec
+            bar.update(1)
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        bar.close()
+        _JOB = None
+    split_stats = {sp: SplitStats() for sp in selected}
+    annot_stats = {sp: AnnotatorStats() for sp in selected}
+    built = {(sp, sc["name"]) for sp, sc in todo}
+    run_requests = run_hits = 0
+    for sp, scene in work:
+        done = read_json(_paths(output, sp, scene["name"])[0], "scene marker")
+        split_stats[sp].add(SplitStats(**done["stats"]))
+        annot_stats[sp].add(AnnotatorStats(**done["annotator"]))
+        if (sp, scene["name"]) in built:
+            run_requests += done["annotator"]["requests"]
+            run_hits += done["annotator"]["cache_hits"]
+    skipped = len(work) - len(todo)
+
+    t1 = time.perf_counter()
+    for sp in selected:
+        files = [output / ".cache" / "scenes" / sp / f"{s['name']}.npz" for s in splits[sp]]
+        _assemble_gt(output / "gt" / f"{sp}.npz", files)
+    metadata = {
+        "schema_version": SCHEMA_VERSION, "dataroot": str(reader.dataroot), "version": version,
+        "splits": {sp: split_stats[sp].records for sp in selected},
+        "options": {"layout": options.layout, "views": options.views, "direct_ratio": options.direct_ratio,
+                    "seed": options.seed, "ablations": options.ablations.model_dump(),
+                    "prompt_variant": options.prompt_variant, "object_history": options.object_history,
+                    "perception": getattr(provider, "source", None) or options.perception, "l0": options.l0, "kappa": options.kappa,
+                    "max_objects": options.max_objects, "all_categories": options.all_categories,
+                    "mission_threshold_m": options.mission_threshold_m,
+                    "drop_incomplete_train": options.drop_incomplete_train, "check_images": options.check_images},
+        "thresholds": options.thresholds.model_dump(),
+        "annotator": {**annotator.describe(), "on_rejected": options.on_rejected,
+                      "splits": {sp: {"annotated": annot_stats[sp].annotated, "accepted": annot_stats[sp].accepted,
+                                      "rejected": annot_stats[sp].rejected,
+                                      "dropped": split_stats[sp].dropped_rejected,
+                                      "as_direct": split_stats[sp].rejected_as_direct,
+                                      "kept": split_stats[sp].rejected_kept} for sp in selected}},
+        "counts": {sp: vars(split_stats[sp]) for sp in selected},
+        "cameras": list(CAMERAS),
+    }
+    write_json(output / "metadata.json", metadata)
+    timer.add("writing", t1)
+    # requests and cache hits of this run only (a resumed scene cost nothing now)
+    return {"output": str(output), "splits": metadata["splits"], "scenes": len(work), "scenes_skipped": skipped,
+            "keyframes": sum(s.keyframes for s in split_stats.values()), "seconds": dict(timer.seconds),
+            "wall_s": time.perf_counter() - t_start, "workers": workers,
+            "annotator_requests": run_requests, "annotator_cache_hits": run_hits}

@@ -1,0 +1,47 @@
+"""Exports of a built dataset: the Agent-Driver GT pickles and LLaVA-style conversation JSON."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from llavida_core.data.dataset import load_dataset
+from llavida_core.errors import UserError
+from llavida_core.io import write_json
+
+GT_EXPORT_FORMATS = ("agentdriver",)
+
+
+def export_gt(dataset_dir, output_dir, *, split: str = "val", fmt: str = "agentdriver") -> list[Path]:
+    """``gt_traj.pkl``, ``gt_traj_mask.pkl``, ``stp3_gt_seg.pkl``, ``uniad_gt_seg.pkl`` (token -> (1, 6, 2) /
+    (1, 6, 200, 200)), through the evaluator's own writer so the two never disagree."""
+    if fmt not in GT_EXPORT_FORMATS:
+        raise UserError(f"unknown GT export format {fmt!r}; known: {', '.join(GT_EXPORT_FORMATS)}")
+    from llavida_core.evaluation.groundtruth import export_agentdriver, load_gt_npz
+
+    ds = load_dataset(dataset_dir)
+    ds._check_split(split)
+    gt = load_gt_npz(ds.root / "gt" / f"{split}.npz")
+    return export_agentdriver(gt, output_dir)
+
+
+def llava_item(record: dict, dataroot: Path) -> dict:
+    """One record as a LLaVA training item: ``<image>`` placeholders where the image items are."""
+    user, assistant = record["conversations"]
+    parts, images = [], []
+    for item in user["content"]:
+        if item["type"] == "image":
+            parts.append("<image>\n")
+            images.append(str(dataroot / record["cameras"][item["view"]]["path"]))
+        else:
+            parts.append(item["text"])
+    answer = "".join(i["text"] for i in assistant["content"] if i["type"] == "text")
+    return {"id": record["sample_token"], "image": images,
+            "conversations": [{"from": "human", "value": "".join(parts)}, {"from": "gpt", "value": answer}]}
+
+
+def export_llava(dataset_dir, output_file, *, split: str = "train") -> int:
+    """LLaVA conversation JSON (a list of ``{id, image: [paths], conversations: [human, gpt]}``)."""
+    ds = load_dataset(dataset_dir)
+    items = [llava_item(r, ds.dataroot) for r in ds.records(split)]
+    write_json(output_file, items, indent=1)
+    return len(items)

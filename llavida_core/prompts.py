@@ -1,0 +1,200 @@
+"""The human / assistant messages of the paper's appendix B, rendered from a dataset record.
+
+Options (recorded in DS/metadata.json and checked at training / prediction):
+
+* ``layout``: ``paper`` (images, then the appendix's one human string) or ``schema_first`` (every constant
+  part — camera sentence, task, action pool, coordinate instruction — first and byte-identical across samples,
+  then the images, then the per-sample ego / perception text), so a prefix KV cache covers the constant part.
+* ``views``: ``all`` (six cameras in the paper's order rear, rear-left, rear-right, front, front-left,
+  front-right) or ``front`` (CAM_FRONT only; the camera sentence changes with it).
+* ``variant``: ``default`` states our sign convention (x positive to the right) in the coordinate
+  instruction; ``paper_verbatim`` is the appendix text word for word.
+* ``ablations``: input side ``ego`` / ``objects``; label side ``motion`` (the ``<prediction>`` object
+  forecasts), ``reasoning`` (``<think>``), ``meta_action`` (the action list). Each removes its part from both
+  the instruction and the answer. ``object_history`` adds each object's 2 s history to the perception string.
+
+The assistant answer is written by :func:`llavida_core.answer.format_answer` (the one formatter).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from llavida_core.answer import ACTION_HEADER, format_actions, format_answer, format_trajectory
+
+CAMERA_ORDER = ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
+MISSION_TEXT = {"LEFT": "turn left", "RIGHT": "turn right", "FORWARD": "go straight"}
+
+
+class Ablations(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    ego: bool = True
+    objects: bool = True
+    motion: bool = True
+    reasoning: bool = True
+    meta_action: bool = True
+
+
+class PromptOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    layout: Literal["paper", "schema_first"] = "paper"
+    views: Literal["all", "front"] = "all"
+    variant: Literal["default", "paper_verbatim"] = "default"
+    ablations: Ablations = Ablations()
+    object_history: bool = False
+
+
+# ---------------------------------------------------------------- constant text (appendix B)
+CAMERA_SENTENCE = {
+    "all": ("You are provided with six synchronized camera images captured from the ego-vehicle "
+            "in the following order: rear, rear-left, rear-right, front, front-left, and front-right. "),
+    "front": "You are provided with one camera image captured from the ego-vehicle's front camera. ",
+}
+TASK_MOTION = (
+    "First, formulate a concise context that integrates scene perception and short-term motion prediction. "
+    "You should provide approximate 2-D Bird-Eye-View coordinates for every notable object's future waypoints in 3 seconds "
+    "in your reasoning process. The higher the ego velocity is, the more distant objects you should consider. ")
+TASK_REASONING = (
+    "Then, based on perception and prediction, provide your chain-of-thought reasoning about the current driving scene, "
+    "integrating potential effects of the notable objects, road and contextual factors, semantic grounding, "
+    "and the driver's mental picture. ")
+TASK_META = (
+    "After that, derive an appropriate driving decision sequence for 3 seconds ahead (one decision per second) and return it exactly "
+    "as a list of lists in the format [['<LATERAL>', '<LONGITUDINAL>'], ['<LATERAL>', '<LONGITUDINAL>'], ['<LATERAL>', '<LONGITUDINAL>']]. ")
+TASK_TRAJECTORY = (
+    "Finally, based on all context and the derived driving decisions, plan a safe, feasible 3-second trajectory of 6 waypoints and return it exactly "
+    "as a list of waypoint tuples in the format [(x1,y1), (x2,y2), (x3,y3), (x4,y4), (x5,y5), (x6,y6)] "
+    "(one waypoint per 0.5 s). ")
+ACTION_POOL = (
+    "<meta action pool> Permissible lateral actions: VEER_LEFT | VEER_RIGHT | CHANGE_LANE_LEFT | CHANGE_LANE_RIGHT | STRAIGHT | TURN_LEFT | TURN_RIGHT. "
+    "Permissible longitudinal actions: ACCELERATE | MAINTAIN | DECELERATE | BRAKE_TO_STOP. </meta action pool> ")
+COORDINATES = {
+    "paper_verbatim": ("<coordinate instruction> Coordinates: X-axis is lateral (left/right), Y-axis is longitudinal (forward). "
+                       "You are at (0,0). Units: meters. </coordinate instruction>"),
+    "default": ("<coordinate instruction> Coordinates: X-axis is lateral (positive to the right, negative to the left), "
+                "Y-axis is longitudinal (positive forward). You are at (0,0). Units: meters. </coordinate instruction>"),
+}
+
+
+def views_for(options: PromptOptions) -> tuple[str, ...]:
+    return CAMERA_ORDER if options.views == "all" else ("CAM_FRONT",)
+
+
+def instruction_text(options: PromptOptions) -> str:
+    """The constant part: task, action pool, coordinate instruction (no camera sentence)."""
+    ab = options.ablations
+    task = (TASK_MOTION if ab.motion else "") + (TASK_REASONING if ab.reasoning else "") \
+        + (TASK_META if ab.meta_action else "") + TASK_TRAJECTORY
+    return f"<task> {task}</task> " + (ACTION_POOL if ab.meta_action else "") + COORDINATES[options.variant]
+
+
+# ---------------------------------------------------------------- per-sample text
+def _f(v: float) -> str:
+    s = f"{float(v):.2f}"
+    return "0.00" if s == "-0.00" else s
+
+
+def _pt(p) -> str:
+    return f"({_f(p[0])}, {_f(p[1])})"
+
+
+def _valid_points(points, mask) -> list:
+    m = np.asarray(mask, dtype=np.float64).reshape(len(points), -1)[:, 0] if len(points) else []
+    return [p for p, keep in zip(points, m) if keep > 0]
+
+
+def ego_text(record: dict) -> str:
+    """Speed, acceleration, yaw rate, 2 s history waypoints, mission goal; two decimals."""
+    ego = record["ego"]
+    hist = _valid_points(record["ego_history"], record["ego_history_mask"])
+    hist_s = format_trajectory(hist) if hist else "none"
+    return (f"speed {_f(ego['speed_mps'])} m/s, acceleration {_f(ego['acceleration_mps2'])} m/s^2, "
+            f"yaw rate {_f(ego['yaw_rate_radps'])} rad/s, 2-second history waypoints {hist_s}, "
+            f"mission goal: {MISSION_TEXT.get(ego['mission_goal'], ego['mission_goal'])}")
+
+
+def _cls(o: dict) -> str:
+    return o["cls"].replace("_", " ")
+
+
+def perception_text(objects: list[dict], object_history: bool = False) -> str:
+    """Key objects' class, BEV position and velocity (and 2 s history with ``object_history``)."""
+    if not objects:
+        return "none"
+    parts = []
+    for o in objects:
+        s = f"{_cls(o)} at {_pt(o['position'])} with velocity {_pt(o['velocity'])} m/s"
+        if object_history:
+            hist = _valid_points(o["history"], o["history_mask"])
+            s += f", past positions {format_trajectory(hist) if hist else 'none'}"
+        parts.append(s)
+    return "; ".join(parts)
+
+
+def prediction_text(objects: list[dict]) -> str:
+    """Key objects' 3 s futures (GT provider): the ``<prediction>`` section of the answer."""
+    if not objects:
+        return "no notable objects"
+    parts = []
+    for o in objects:
+        fut = _valid_points(o.get("future") or [], o.get("future_mask") or [])
+        tail = f"future waypoints {format_trajectory(fut)}" if fut else "future waypoints unknown"
+        parts.append(f"{_cls(o)} at {_pt(o['position'])}: {tail}")
+    return "; ".join(parts)
+
+
+def sample_text(record: dict, options: PromptOptions) -> str:
+    ab = options.ablations
+    out = ""
+    if ab.ego:
+        out += f"The current state information of the ego-vehicle is: {ego_text(record)}. "
+    if ab.objects:
+        out += ("The current perceived notable objects are listed here: "
+                f"{perception_text(record['objects'], options.object_history)}. ")
+    return out
+
+
+# ---------------------------------------------------------------- messages
+def user_message(record: dict, options: PromptOptions) -> dict:
+    """The user turn in the generic message format; image items carry ``view``."""
+    images = [{"type": "image", "view": v} for v in views_for(options)]
+    camera = CAMERA_SENTENCE[options.views]
+    if options.layout == "paper":
+        text = camera + sample_text(record, options) + instruction_text(options)
+        content = images + [{"type": "text", "text": text}]
+    else:
+        content = [{"type": "text", "text": camera + instruction_text(options)}] + images
+        per_sample = sample_text(record, options).rstrip()
+        if per_sample:
+            content.append({"type": "text", "text": per_sample})
+    return {"role": "user", "content": content}
+
+
+def constant_prefix(options: PromptOptions) -> str:
+    """The byte-identical leading text of every ``schema_first`` user turn."""
+    return CAMERA_SENTENCE[options.views] + instruction_text(options)
+
+
+def answer_text(record: dict, options: PromptOptions, direct: bool | None = None) -> str:
+    """The assistant answer; ``direct`` defaults to the record's own ``direct`` flag."""
+    direct = record.get("direct", False) if direct is None else direct
+    ab = options.ablations
+    reasoning = record.get("reasoning") or {}
+    text = format_answer(
+        record["ego_future"], record["meta_actions"],
+        prediction=reasoning.get("prediction") if ab.motion else None,
+        reasoning=reasoning.get("text") if ab.reasoning else None,
+        direct=direct)
+    if not ab.meta_action:
+        text = text.replace(f"{ACTION_HEADER} {format_actions(record['meta_actions'])}\n\n", "", 1)
+    return text
+
+
+def conversation(record: dict, options: PromptOptions, direct: bool | None = None) -> list[dict]:
+    return [user_message(record, options),
+            {"role": "assistant", "content": [{"type": "text", "text": answer_text(record, options, direct)}]}]

@@ -1,0 +1,156 @@
+"""Prompt rendering (paper appendix B): layouts, views, variants, ablations, direct output."""
+
+import pytest
+
+from llavida_core.answer import parse_answer
+from llavida_core.prompts import (
+    CAMERA_ORDER,
+    Ablations,
+    PromptOptions,
+    answer_text,
+    constant_prefix,
+    conversation,
+    ego_text,
+    perception_text,
+    prediction_text,
+    user_message,
+)
+
+# The appendix's human_message_value, word for word (with {ego} and {perception} left to fill).
+PAPER_HUMAN = (
+    "You are provided with six synchronized camera images captured from the ego-vehicle "
+    "in the following order: rear, rear-left, rear-right, front, front-left, and front-right. "
+    "The current state information of the ego-vehicle is: {ego}. "
+    "The current perceived notable objects are listed here: {perception}. "
+    "<task> First, formulate a concise context that integrates scene perception and short-term motion prediction. "
+    "You should provide approximate 2-D Bird-Eye-View coordinates for every notable object's future waypoints in 3 seconds "
+    "in your reasoning process. The higher the ego velocity is, the more distant objects you should consider. "
+    "Then, based on perception and prediction, provide your chain-of-thought reasoning about the current driving scene, "
+    "integrating potential effects of the notable objects, road and contextual factors, semantic grounding, "
+    "and the driver's mental picture. "
+    "After that, derive an appropriate driving decision sequence for 3 seconds ahead (one decision per second) and return it exactly "
+    "as a list of lists in the format [['<LATERAL>', '<LONGITUDINAL>'], ['<LATERAL>', '<LONGITUDINAL>'], ['<LATERAL>', '<LONGITUDINAL>']]. "
+    "Finally, based on all context and the derived driving decisions, plan a safe, feasible 3-second trajectory of 6 waypoints and return it exactly "
+    "as a list of waypoint tuples in the format [(x1,y1), (x2,y2), (x3,y3), (x4,y4), (x5,y5), (x6,y6)] "
+    "(one waypoint per 0.5 s). </task> "
+    "<meta action pool> Permissible lateral actions: VEER_LEFT | VEER_RIGHT | CHANGE_LANE_LEFT | CHANGE_LANE_RIGHT | STRAIGHT | TURN_LEFT | TURN_RIGHT. "
+    "Permissible longitudinal actions: ACCELERATE | MAINTAIN | DECELERATE | BRAKE_TO_STOP. </meta action pool> "
+    "<coordinate instruction> Coordinates: X-axis is lateral (left/right), Y-axis is longitudinal (forward). "
+    "You are at (0,0). Units: meters. </coordinate instruction>"
+)
+
+
+def make_record(speed=5.123, objects=None, direct=False):
+    objs = objects if objects is not None else [
+        {"track_id": "a", "category": "vehicle.car", "cls": "car", "position": [3.204, 30.0], "velocity": [0.0, -2.0],
+         "yaw": 0.0, "size": [1.9, 4.5, 1.6], "history": [[3.2, 34.0], [3.2, 33.0], [3.2, 32.0], [3.2, 31.0]],
+         "history_mask": [0.0, 1.0, 1.0, 1.0],
+         "future": [[3.2, 29.0], [3.2, 28.0], [3.1, 27.0], [3.1, 26.0], [0.0, 0.0], [0.0, 0.0]],
+         "future_mask": [1.0, 1.0, 1.0, 1.0, 0.0, 0.0]},
+        {"track_id": "b", "category": "human.pedestrian.adult", "cls": "pedestrian", "position": [-1.5, -20.0],
+         "velocity": [-0.004, 0.0], "yaw": 0.0, "size": [0.6, 0.7, 1.8], "history": [[0, 0]] * 4,
+         "history_mask": [0.0] * 4, "future": [[-1.5, -20.0]] * 6, "future_mask": [1.0] * 6}]
+    return {
+        "sample_token": "tok", "ego": {"speed_mps": speed, "acceleration_mps2": -0.5, "yaw_rate_radps": 0.01,
+                                       "heading_global_rad": 1.0, "mission_goal": "LEFT"},
+        "ego_history": [[0.0, 0.0], [0.01, -7.5], [0.0, -5.0], [0.0, -2.5]], "ego_history_mask": [0.0, 1.0, 1.0, 1.0],
+        "ego_future": [[0.0, 2.5], [0.1, 5.0], [0.3, 7.5], [0.6, 10.0], [1.0, 12.5], [1.5, 15.0]],
+        "ego_future_mask": [[1.0, 1.0]] * 6,
+        "meta_actions": [["STRAIGHT", "MAINTAIN"], ["VEER_LEFT", "MAINTAIN"], ["TURN_LEFT", "DECELERATE"]],
+        "objects": objs,
+        "reasoning": {"prediction": prediction_text(objs), "text": "1) Potential effects\n   none", "accepted": True},
+        "direct": direct,
+    }
+
+
+def test_paper_verbatim_is_the_appendix_text():
+    rec = make_record()
+    msg = user_message(rec, PromptOptions(variant="paper_verbatim"))
+    assert [i["type"] for i in msg["content"]] == ["image"] * 6 + ["text"]
+    assert [i["view"] for i in msg["content"][:6]] == list(CAMERA_ORDER)
+    assert CAMERA_ORDER == ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_FRONT", "CAM_FRONT_LEFT",
+                            "CAM_FRONT_RIGHT")
+    expected = PAPER_HUMAN.format(ego=ego_text(rec), perception=perception_text(rec["objects"]))
+    assert msg["content"][-1]["text"] == expected
+
+
+def test_default_variant_states_our_sign():
+    text = user_message(make_record(), PromptOptions())["content"][-1]["text"]
+    assert "positive to the right" in text
+    assert text.replace("(positive to the right, negative to the left)", "(left/right)").replace(
+        "longitudinal (positive forward)", "longitudinal (forward)") == PAPER_HUMAN.format(
+        ego=ego_text(make_record()), perception=perception_text(make_record()["objects"]))
+
+
+def test_ego_and_perception_strings():
+    rec = make_record()
+    ego = ego_text(rec)
+    assert ego.startswith("speed 5.12 m/s, acceleration -0.50 m/s^2, yaw rate 0.01 rad/s")
+    assert "[(0.01, -7.50), (0.00, -5.00), (0.00, -2.50)]" in ego  # the masked -2.0 s point is left out
+    assert ego.endswith("mission goal: turn left")
+    per = perception_text(rec["objects"])
+    assert per == ("car at (3.20, 30.00) with velocity (0.00, -2.00) m/s; "
+                   "pedestrian at (-1.50, -20.00) with velocity (0.00, 0.00) m/s")
+    assert "past positions [(3.20, 33.00)" in perception_text(rec["objects"], object_history=True)
+    assert perception_text([]) == "none"
+    pred = prediction_text(rec["objects"])
+    assert "car at (3.20, 30.00): future waypoints [(3.20, 29.00), (3.20, 28.00), (3.10, 27.00), (3.10, 26.00)]" in pred
+    assert "3-second trajectory" not in pred
+
+
+def test_front_view_changes_camera_sentence_and_images():
+    msg = user_message(make_record(), PromptOptions(views="front"))
+    assert [i.get("view") for i in msg["content"] if i["type"] == "image"] == ["CAM_FRONT"]
+    assert msg["content"][-1]["text"].startswith("You are provided with one camera image captured from the "
+                                                 "ego-vehicle's front camera.")
+
+
+def test_schema_first_constant_prefix_is_byte_identical():
+    opts = PromptOptions(layout="schema_first")
+    a = user_message(make_record(speed=1.0), opts)
+    b = user_message(make_record(speed=9.0, objects=[]), opts)
+    assert a["content"][0] == b["content"][0]
+    assert a["content"][0]["text"] == constant_prefix(opts)
+    assert [i["type"] for i in a["content"]] == ["text"] + ["image"] * 6 + ["text"]
+    assert a["content"][-1] != b["content"][-1]
+    assert a["content"][-1]["text"].startswith("The current state information of the ego-vehicle is: speed 1.00")
+    assert "<task>" not in a["content"][-1]["text"]
+
+
+def test_answer_canonical_and_direct_parse():
+    rec = make_record()
+    full = answer_text(rec, PromptOptions())
+    assert full.startswith("<prediction> car at (3.20, 30.00)")
+    assert "<think> 1) Potential effects" in full
+    parsed = parse_answer(full)
+    assert parsed.ok and parsed.meta_actions == [tuple(a) for a in rec["meta_actions"]]
+    assert parsed.trajectory.tolist() == rec["ego_future"]
+    direct = answer_text(rec, PromptOptions(), direct=True)
+    assert direct.startswith("### Correct action:")
+    assert parse_answer(direct).ok
+    conv = conversation(make_record(direct=True), PromptOptions())
+    assert conv[1]["role"] == "assistant" and conv[1]["content"][0]["text"] == direct
+
+
+@pytest.mark.parametrize("switch,absent_prompt,absent_answer", [
+    ("motion", "future waypoints in 3 seconds", "<prediction>"),
+    ("reasoning", "chain-of-thought", "<think>"),
+    ("meta_action", "<meta action pool>", "### Correct action:"),
+])
+def test_label_ablations(switch, absent_prompt, absent_answer):
+    opts = PromptOptions(ablations=Ablations(**{switch: False}))
+    rec = make_record()
+    assert absent_prompt not in user_message(rec, opts)["content"][-1]["text"]
+    ans = answer_text(rec, opts)
+    assert absent_answer not in ans
+    assert parse_answer(ans).ok
+
+
+def test_input_ablations():
+    rec = make_record()
+    text = user_message(rec, PromptOptions(ablations=Ablations(ego=False)))["content"][-1]["text"]
+    assert "state information of the ego-vehicle" not in text and "notable objects are listed" in text
+    text = user_message(rec, PromptOptions(ablations=Ablations(objects=False)))["content"][-1]["text"]
+    assert "notable objects are listed" not in text and "state information of the ego-vehicle" in text
+    msg = user_message(rec, PromptOptions(layout="schema_first", ablations=Ablations(ego=False, objects=False)))
+    assert msg["content"][-1]["type"] == "image"  # no per-sample text at all
