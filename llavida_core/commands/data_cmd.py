@@ -49,6 +49,11 @@ def build_dataset_command(
     no_meta_action: bool = typer.Option(False, "--no-meta-action", help="Ablation: no meta-action list."),
     object_history: bool = typer.Option(False, "--object-history", help="Add objects' 2 s histories to the prompt."),
     perception: str = typer.Option("gt", "--perception", help="Perception provider (gt, or NAME:SOURCE)."),
+    detections: Path = typer.Option(None, "--detections",  # noqa: B008
+                                    help="Detection-submission JSON (results_nusc.json) for --perception bevformer."),
+    perception_allow_missing: bool = typer.Option(False, "--perception-allow-missing",
+                                                  help="Samples missing from the detections have no objects."),
+    score_threshold: float = typer.Option(None, "--score-threshold", help="Detections below this score are dropped."),
     l0: float = typer.Option(None, "--l0", help="Key-object radius at standstill, metres (L(v) = L0 + kappa |v|)."),
     kappa: float = typer.Option(None, "--kappa", help="Key-object radius growth, seconds."),
     max_objects: int = typer.Option(None, "--max-objects", help="At most this many key objects (nearest first)."),
@@ -74,7 +79,17 @@ def build_dataset_command(
     from llavida_core.data.reasoning import OpenAIOptions
     from llavida_core.prompts import Ablations
 
+    if detections is not None:
+        if ":" in perception:
+            raise UserError("give the detections file either as --perception NAME:FILE or with --detections, not both")
+        perception = f"{perception}:{detections.resolve()}"
+    perception_options = {}
+    if perception_allow_missing:
+        perception_options["allow_missing"] = True
+    if score_threshold is not None:
+        perception_options["score_threshold"] = score_threshold
     fields = {
+        "perception_options": perception_options,
         "layout": layout, "views": views, "direct_ratio": direct_ratio, "seed": seed,
         "prompt_variant": prompt_variant,
         "ablations": Ablations(ego=not no_ego, objects=not no_objects, motion=not no_motion,

@@ -58,6 +58,7 @@ class BuildOptions(BaseModel):
     prompt_variant: Literal["default", "paper_verbatim"] = "default"
     object_history: bool = False  # 2 s object histories in the perception string
     perception: str = "gt"
+    perception_options: dict[str, Any] = {}  # passed to the provider's configure(), e.g. score_threshold
     l0: float = DEFAULT_L0_M
     kappa: float = DEFAULT_KAPPA_S
     max_objects: int | None = None
@@ -139,12 +140,27 @@ def _perception(options: BuildOptions, registry):
         if configure is None:
             raise UserError(f"perception provider {name!r} takes no source (got {options.perception!r})")
         provider = configure(arg)
+    if options.perception_options:
+        configure = getattr(provider, "configure", None)
+        if configure is None:
+            raise UserError(f"perception provider {name!r} takes no options (got {options.perception_options})")
+        provider = configure(**options.perception_options)
     return provider
+
+
+def _source_digest(options: BuildOptions) -> str | None:
+    """Hash of a perception source file, so a changed detections file invalidates built scenes."""
+    _, _, arg = options.perception.partition(":")
+    path = Path(arg) if arg else None
+    if path is None or not path.is_file():
+        return None
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _fingerprint(dataroot: Path, version: str, split: str, options: BuildOptions) -> str:
     blob = json.dumps({"schema": SCHEMA_VERSION, "dataroot": str(dataroot), "version": version, "split": split,
-                       "options": options.model_dump(mode="json")}, sort_keys=True)
+                       "options": options.model_dump(mode="json"), "perception": _source_digest(options)},
+                      sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -411,7 +427,9 @@ def build_dataset(dataroot, version: str, output, *, split: str = "all", options
         "options": {"layout": options.layout, "views": options.views, "direct_ratio": options.direct_ratio,
                     "seed": options.seed, "ablations": options.ablations.model_dump(),
                     "prompt_variant": options.prompt_variant, "object_history": options.object_history,
-                    "perception": getattr(provider, "source", None) or options.perception, "l0": options.l0, "kappa": options.kappa,
+                    "perception": getattr(provider, "source", None) or options.perception,
+                    "perception_details": provider.describe() if hasattr(provider, "describe") else None,
+                    "l0": options.l0, "kappa": options.kappa,
                     "max_objects": options.max_objects, "all_categories": options.all_categories,
                     "mission_threshold_m": options.mission_threshold_m,
                     "drop_incomplete_train": options.drop_incomplete_train, "check_images": options.check_images},
