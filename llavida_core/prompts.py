@@ -9,6 +9,7 @@ Options (recorded in DS/metadata.json and checked at training / prediction):
   front-right) or ``front`` (CAM_FRONT only; the camera sentence changes with it).
 * ``variant``: ``default`` states our sign convention (x positive to the right) in the coordinate
   instruction; ``paper_verbatim`` is the appendix text word for word.
+* ``answer_format``: ``canonical`` (appendix B) or the opt-in ``compact`` line (``### traj-cm: ...``).
 * ``ablations``: input side ``ego`` / ``objects``; label side ``motion`` (the ``<prediction>`` object
   forecasts), ``reasoning`` (``<think>``), ``meta_action`` (the action list). Each removes its part from both
   the instruction and the answer. ``object_history`` adds each object's 2 s history to the perception string.
@@ -47,6 +48,9 @@ class PromptOptions(BaseModel):
     variant: Literal["default", "paper_verbatim"] = "default"
     ablations: Ablations = Ablations()
     object_history: bool = False
+    # "compact" is the opt-in one-line answer (answer.format_compact: ~49 instead of ~116 Qwen tokens for the
+    # action list + trajectory); never the default. It always carries the action codes.
+    answer_format: Literal["canonical", "compact"] = "canonical"
 
 
 # ---------------------------------------------------------------- constant text (appendix B)
@@ -189,7 +193,9 @@ def answer_text(record: dict, options: PromptOptions, direct: bool | None = None
         record["ego_future"], record["meta_actions"],
         prediction=reasoning.get("prediction") if ab.motion else None,
         reasoning=reasoning.get("text") if ab.reasoning else None,
-        direct=direct)
+        direct=direct, compact=options.answer_format == "compact")
+    if not ab.meta_action and options.answer_format == "compact":
+        raise ValueError("the compact answer always carries the meta-actions: it cannot drop them")
     if not ab.meta_action:
         text = text.replace(f"{ACTION_HEADER} {format_actions(record['meta_actions'])}\n\n", "", 1)
     return text

@@ -132,6 +132,18 @@ def test_answer_canonical_and_direct_parse():
     assert conv[1]["role"] == "assistant" and conv[1]["content"][0]["text"] == direct
 
 
+def test_compact_answer_format_is_opt_in_and_parses_to_the_same_labels():
+    rec = make_record(direct=True)
+    compact = answer_text(rec, PromptOptions(answer_format="compact"))
+    assert compact.startswith("### traj-cm: ") and "3-second trajectory" not in compact
+    parsed = parse_answer(compact)
+    assert parsed.format == "compact" and parsed.trajectory.tolist() == rec["ego_future"]
+    assert parsed.meta_actions == [tuple(a) for a in rec["meta_actions"]]
+    assert PromptOptions().answer_format == "canonical"
+    with pytest.raises(ValueError):
+        answer_text(rec, PromptOptions(answer_format="compact", ablations=Ablations(meta_action=False)))
+
+
 @pytest.mark.parametrize("switch,absent_prompt,absent_answer", [
     ("motion", "future waypoints in 3 seconds", "<prediction>"),
     ("reasoning", "chain-of-thought", "<think>"),

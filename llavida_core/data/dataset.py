@@ -126,7 +126,8 @@ class Dataset:
         """The prompt options the records were rendered with (to re-render or to check at prediction)."""
         o = self.metadata["options"]
         return PromptOptions(layout=o["layout"], views=o["views"], variant=o["prompt_variant"],
-                             ablations=Ablations(**o["ablations"]), object_history=o.get("object_history", False))
+                             ablations=Ablations(**o["ablations"]), object_history=o.get("object_history", False),
+                             answer_format=o.get("answer_format", "canonical"))
 
 
 def load_dataset(ds_dir) -> Dataset:

@@ -1,0 +1,108 @@
+"""``llavida train``: build -> SFT -> pairs -> TPO -> eval in one resumable run directory."""
+
+from __future__ import annotations
+
+import re
+import sys
+from pathlib import Path
+
+import typer
+
+from llavida_core.errors import UserError
+
+HUB_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[\w.-]+")
+
+
+def _check_model(model: str | None) -> None:
+    if model is None or Path(model).expanduser().exists():
+        return
+    if HUB_ID.fullmatch(model) and not model.startswith("."):
+        return  # a hub id: the backbone's loader resolves it (offline-safe, one clear error)
+    raise UserError(f"--model: model path not found: {model}")
+
+
+def _default_output(backbone: str, preset: str | None, model: str | None, seed: int | None) -> Path:
+    source = preset or Path(model.rstrip("/")).name
+    return Path("runs") / (f"{backbone}-{source}" + (f"-s{seed}" if seed else ""))
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("train")
+    def train(
+        ctx: typer.Context,
+        backbone: str = typer.Option(None, "--backbone", help="Backbone plugin name (see `llavida plugins list`)."),
+        preset: str = typer.Option(None, "--preset", help="Build a preset model in code: test | tiny "
+                                   "(tiny selects the demo recipe profile)."),
+        model: str = typer.Option(None, "--model", help="Start from this model directory or hub id "
+                                  "(the paper's recipe values)."),
+        dataroot: str = typer.Option(None, "--dataroot", help="nuScenes root; without it the built-in "
+                                     "synthetic data is generated."),
+        version: str = typer.Option(None, "--version", help="nuScenes version, e.g. v1.0-mini / v1.0-trainval."),
+        config: Path = typer.Option(None, "--config", help="A run config YAML merged over the profile."),  # noqa: B008
+        output: Path = typer.Option(None, "--output",  # noqa: B008
+                                    help="Run directory (default runs/<backbone>-<source>)."),
+        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,eval."),
+        seed: int = typer.Option(None, "--seed", help="Seed of data synthesis, model init, sampling."),
+        profile: str = typer.Option(None, "--profile", help="Recipe profile: paper | demo | test "
+                                    "(default: by --preset)."),
+        eval_perception: str = typer.Option(None, "--eval-perception", help="Perception of the evaluated "
+                                            "prompts, e.g. bevformer (training stays on gt)."),
+        detections: Path = typer.Option(None, "--detections",  # noqa: B008
+                                        help="Detection-submission JSON for --eval-perception bevformer."),
+    ):
+        """Run the LLaViDA recipe: dataset, SFT, TPO pairs, TPO, evaluation with baselines."""
+        from llavida_core.cli import get_registry
+        from llavida_core.config import resolve
+        from llavida_core.training.pipeline import parse_stages
+
+        if preset is not None and model is not None:
+            raise UserError("give either --preset or --model, not both")
+        names = parse_stages(stages)
+        if preset is not None and preset not in ("test", "tiny"):
+            raise UserError(f"--preset must be test or tiny, not {preset!r}")
+        _check_model(model)
+        overrides: dict = {"backbone": backbone, "preset": preset, "model": model, "seed": seed}
+        data: dict = {}
+        if dataroot is not None:
+            data["dataroot"] = str(Path(dataroot).resolve())
+        if version is not None:
+            data["version"] = version
+        if data:
+            overrides["data"] = data
+        if detections is not None and eval_perception is None:
+            raise UserError("--detections goes with --eval-perception NAME")
+        if eval_perception is not None:
+            if detections is not None and not detections.is_file():
+                raise UserError(f"--detections not found: {detections}")
+            source = f"{eval_perception}:{detections.resolve()}" if detections is not None else eval_perception
+            overrides["eval"] = {"perception": source}
+        cfg = resolve(file=config, overrides=overrides, profile=profile)
+        if cfg.backbone is None:
+            raise UserError("--backbone is required (or `backbone:` in --config)")
+        if cfg.preset is None and cfg.model is None:
+            raise UserError("give --preset test|tiny or --model PATH")
+        _check_model(cfg.model)
+        registry = get_registry(ctx)
+        registry.backbone(cfg.backbone)  # unknown backbone: one line, exit 2
+        registry.reward(cfg.tpo.reward)
+        registry.perception(cfg.eval.perception.partition(":")[0])
+        if cfg.data.dataroot is not None and not Path(cfg.data.dataroot).is_dir():
+            raise UserError(f"--dataroot not found: {cfg.data.dataroot}")
+        run_dir = output or _default_output(cfg.backbone, cfg.preset, cfg.model, cfg.seed)
+        run(run_dir, cfg, registry, names)
+
+
+def run(run_dir, cfg, registry, names, *, callbacks=None) -> dict:
+    from llavida_core.training.pipeline import is_main
+    from llavida_core.training.stages import make_pipeline
+
+    def log(msg: str) -> None:
+        if is_main():
+            print(msg, file=sys.stderr, flush=True)
+
+    pipeline = make_pipeline(Path(run_dir), cfg, registry, callbacks=callbacks)
+    status = pipeline.run(names, log=log)
+    report = Path(run_dir) / "eval" / "report.md"
+    if "eval" in names and report.is_file() and is_main():
+        print(f"report: {report}")
+    return status

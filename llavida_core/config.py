@@ -1,0 +1,282 @@
+"""Run configs of ``llavida train``: pydantic models (``extra="forbid"``), YAML in and YAML out.
+
+A run config is resolved in layers: the paper's defaults (the field defaults below) < a named recipe
+profile (``PROFILES``; ``--preset tiny`` selects ``demo``, ``--preset test`` selects ``test``) < the
+user's ``--config run.yaml`` < the command-line flags. ``RUN/config.yaml`` holds the fully resolved
+result, so a run can be repeated from it alone.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from llavida_core.errors import UserError
+
+STAGES = ("build", "sft", "pairs", "tpo", "eval")
+SCHEMA_VERSION = 1
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class SyntheticConfig(_Strict):
+    """The built-in synthetic nuScenes used when no ``dataroot`` is given."""
+
+    scenes: int = Field(10, ge=2)
+    density: int = Field(12, ge=0)  # agents near the ego per keyframe
+    image_size: tuple[int, int] = (320, 180)  # camera JPEG width, height
+    seed: int = 0
+
+
+class DataConfig(_Strict):
+    dataroot: str | None = None  # None: build the synthetic data
+    version: str = "v1.0-mini"
+    synthetic: SyntheticConfig = SyntheticConfig()
+    # Passed to the dataset builder's ``BuildOptions`` (layout, views, direct_ratio, ablations, ...);
+    # validated against it when the build stage runs. Empty = the builder's (the paper's) defaults.
+    options: dict[str, Any] = {}
+
+
+class LoraConfig(_Strict):
+    r: int = Field(16, ge=1)
+    alpha: int = Field(32, ge=1)
+    dropout: float = Field(0.05, ge=0, lt=1)
+    target: str | None = None  # regex of module names; None = the backbone's ``module_keys.lora_target``
+
+
+class TrainCommon(_Strict):
+    """What SFT and TPO share: optimisation, batching, checkpoints."""
+
+    lr_llm: float = Field(5e-7, gt=0)
+    lr_vision: float = Field(5e-8, ge=0)
+    lr_projector: float | None = Field(None, ge=0)  # None = lr_llm
+    lr_scheduler: str = "cosine"
+    warmup_ratio: float = Field(0.03, ge=0, lt=1)
+    weight_decay: float = Field(0.0, ge=0)
+    max_grad_norm: float = Field(1.0, gt=0)
+    epochs: float = Field(3, gt=0)
+    max_steps: int | None = Field(None, ge=1)  # overrides epochs when set
+    per_device_batch: int = Field(1, ge=1)
+    # The paper's effective batch (1 per device x 4 GPUs); gradient accumulation makes up the rest,
+    # so the same config gives the same optimisation on 1 process or on 4.
+    global_batch: int = Field(4, ge=1)
+    finetune: Literal["full", "lora"] = "full"
+    lora: LoraConfig = LoraConfig()
+    freeze_vision: bool = False
+    freeze_projector: bool = False
+    max_length: int | None = Field(None, ge=16)  # tokens; a longer sample is dropped (never cut), and counted
+    save_steps: int = Field(500, ge=1)
+    save_total_limit: int = Field(3, ge=1)
+    logging_steps: int = Field(10, ge=1)
+    bf16: Literal["auto", True, False] = "auto"  # auto: on where the hardware has it, off on CPU
+
+
+class SFTConfig(TrainCommon):
+    lambda_weight: float = Field(1.2, ge=0)  # λ of L = L_reason + λ (L_traj + L_meta), paper §3.3
+    # The TPO reference is "the best SFT checkpoint" (§3.4): by val L2 when a val split exists, else the last.
+    select: Literal["val_l2", "last"] = "val_l2"
+    select_max_samples: int | None = Field(None, ge=1)  # val samples used to rank checkpoints; None = all
+
+
+class TPOConfig(TrainCommon):
+    lr_vision: float = Field(0.0, ge=0)
+    epochs: float = Field(1, gt=0)
+    freeze_vision: bool = True
+    beta: float = Field(0.1, gt=0)
+    k: int = Field(16, ge=2)
+    temperature: float = Field(1.5, gt=0)
+    top_p: float = Field(1.0, gt=0, le=1)
+    max_new_tokens: int = Field(1024, ge=8)
+    sample_batch: int = Field(1, ge=1)  # prompts per generate call (each with k return sequences)
+    reward: str = "l2"
+    # "worst": an unparseable sample ranks worst and can be y- (issue / paper reading);
+    # "skip": unparseable samples never enter a pair (a named variant, not the default).
+    unparsed: Literal["worst", "skip"] = "worst"
+    max_prompts: int | None = Field(None, ge=1)  # cap on training prompts sampled; None = all
+    # Word truncation applied to answers in training (the official code cut at 90); None = none.
+    # Each pair is checked that its chosen trajectory survives it.
+    max_answer_words: int | None = Field(None, ge=1)
+
+    @model_validator(mode="after")
+    def _vision(self):
+        if self.freeze_vision is False and self.lr_vision == 0:
+            raise ValueError("tpo.freeze_vision is false but tpo.lr_vision is 0")
+        return self
+
+
+class EvalConfig(_Strict):
+    split: Literal["val", "train"] = "val"
+    max_new_tokens: int = Field(1024, ge=8)
+    batch_size: int = Field(8, ge=1)
+    max_samples: int | None = Field(None, ge=1)
+    baselines: list[str] = ["constant-velocity", "constant-velocity-yaw", "ego-mlp"]
+    # Prefill the assistant turn with the direct-output trigger ("### Correct action:").
+    direct_prefill: bool = False
+    # Perception of the evaluated prompts (training stays on gt): "gt" or e.g. "bevformer:/abs/results_nusc.json";
+    # a non-gt value builds an evaluation variant of the val split (RUN/dataset/perception_eval/).
+    perception: str = "gt"
+    perception_options: dict[str, Any] = {}  # e.g. {"allow_missing": true, "score_threshold": 0.3}
+
+
+class RunConfig(_Strict):
+    schema_version: Literal[1] = SCHEMA_VERSION
+    profile: str = "paper"
+    backbone: str | None = None
+    preset: Literal["test", "tiny"] | None = None
+    model: str | None = None
+    backbone_options: dict[str, Any] = {}  # the backbone's load options (validated by the backbone)
+    seed: int = 0
+    data: DataConfig = DataConfig()
+    sft: SFTConfig = SFTConfig()
+    tpo: TPOConfig = TPOConfig()
+    eval: EvalConfig = EvalConfig()
+
+    @model_validator(mode="after")
+    def _source(self):
+        if self.preset is not None and self.model is not None:
+            raise ValueError("give either preset or model, not both")
+        return self
+
+    def to_dict(self) -> dict:
+        return self.model_dump(mode="json")
+
+
+# ---------------------------------------------------------------- profiles
+# A profile is a partial config merged over the paper's defaults. The paper's values stay the defaults.
+PROFILES: dict[str, dict] = {
+    "paper": {},
+    # The README's main job on 2 CPU cores (<= 10 min with build and eval): few synthetic scenes, the front
+    # view, schema_first, direct answers, an lr that lets a random-initialised model learn, small K and tau.
+    "demo": {
+        "data": {
+            "synthetic": {"scenes": 10, "density": 6, "image_size": [112, 63]},
+            "options": {"layout": "schema_first", "views": "front", "direct_ratio": 1.0, "max_objects": 3,
+                        "answer_format": "compact"},
+        },
+        "sft": {
+            "lr_llm": 2e-3, "lr_vision": 2e-3, "lr_projector": 2e-3, "lr_scheduler": "cosine",
+            "warmup_ratio": 0.03, "epochs": 50, "max_steps": 500, "per_device_batch": 2, "global_batch": 2,
+            "save_steps": 250, "save_total_limit": 2, "logging_steps": 25, "select": "val_l2",
+            "select_max_samples": 32,
+        },
+        "tpo": {
+            "lr_llm": 1e-5, "lr_projector": 1e-5, "epochs": 1, "per_device_batch": 2, "global_batch": 4,
+            "k": 4, "temperature": 1.0, "max_new_tokens": 80, "sample_batch": 8, "max_prompts": 48,
+            "save_steps": 50, "logging_steps": 5,
+        },
+        "eval": {"max_new_tokens": 80, "batch_size": 16, "direct_prefill": False},
+    },
+    # The test suite's end-to-end run (< 2 minutes): two scenes, a handful of steps.
+    "test": {
+        "data": {
+            "synthetic": {"scenes": 2, "density": 3, "image_size": [64, 36]},
+            "options": {"layout": "schema_first", "views": "front", "direct_ratio": 1.0},
+        },
+        "sft": {
+            "lr_llm": 1e-3, "lr_vision": 1e-3, "lr_projector": 1e-3, "epochs": 1, "max_steps": 4,
+            "per_device_batch": 1, "global_batch": 2, "save_steps": 2, "save_total_limit": 2,
+            "logging_steps": 1, "select_max_samples": 4,
+        },
+        "tpo": {
+            "lr_llm": 1e-4, "lr_projector": 1e-4, "per_device_batch": 1, "global_batch": 2, "max_steps": 2,
+            "k": 2, "temperature": 1.0, "max_new_tokens": 24, "sample_batch": 4, "max_prompts": 4,
+            "save_steps": 1, "logging_steps": 1,
+        },
+        "eval": {"max_new_tokens": 24, "batch_size": 8, "max_samples": 8, "baselines": ["constant-velocity"]},
+    },
+}
+
+PRESET_PROFILES = {"tiny": "demo", "test": "test", None: "paper"}
+
+
+def deep_merge(base: dict, over: dict) -> dict:
+    """``over`` merged into a copy of ``base``; nested dicts merge, anything else replaces."""
+    out = copy.deepcopy(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = copy.deepcopy(value)
+    return out
+
+
+def _error_line(err: ValidationError, source: str) -> str:
+    first = err.errors()[0]
+    where = ".".join(str(p) for p in first["loc"]) or "(top level)"
+    if first["type"] == "extra_forbidden":
+        return f"{source}: unknown config key {where!r}"
+    return f"{source}: {where}: {first['msg']}"
+
+
+def validate(data: dict, source: str = "config") -> RunConfig:
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as err:
+        raise UserError(_error_line(err, source)) from None
+
+
+def load_yaml(path) -> dict:
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as err:
+        raise UserError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: a run config must be a mapping, got {type(data).__name__}")
+    return data
+
+
+def dump_yaml(config: RunConfig) -> str:
+    import yaml
+
+    return yaml.safe_dump(config.to_dict(), sort_keys=False, default_flow_style=False)
+
+
+def resolve(*, file: str | Path | None = None, overrides: dict | None = None,
+            profile: str | None = None) -> RunConfig:
+    """Paper defaults < profile < YAML file < ``overrides`` (CLI flags, ``None`` values ignored)."""
+    user = load_yaml(file) if file is not None else {}
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    preset = overrides.get("preset", user.get("preset"))
+    if overrides.get("model") is not None:
+        preset = None
+        user.pop("preset", None)
+    name = profile or overrides.get("profile") or user.get("profile") or PRESET_PROFILES.get(preset, "paper")
+    if name not in PROFILES:
+        raise UserError(f"unknown recipe profile {name!r}; known: {', '.join(sorted(PROFILES))}")
+    merged = deep_merge(PROFILES[name], user)
+    merged = deep_merge(merged, overrides)
+    merged["profile"] = name
+    return validate(merged, str(file) if file is not None else "config")
+
+
+def read_run_config(path) -> RunConfig:
+    return validate(load_yaml(path), str(path))
+
+
+PROFILE_HEADER = """\
+# The demo recipe profile (what `llavida train --preset tiny` uses), as a file to copy and edit.
+# tests/test_training_config.py keeps it equal to the built-in profile (llavida_core/config.py);
+# regenerate with: python -c "from llavida_core.config import export_profile; print(export_profile('demo'), end='')"
+# Sized for 2 CPU cores: few synthetic scenes, the front view, schema_first, direct answers, at most 3
+# objects in the prompt, an lr that lets a randomly initialised model learn, small K and tau, token caps.
+# The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
+"""
+
+
+def export_profile(name: str) -> str:
+    """A profile as YAML (``configs/demo.yaml`` is ``export_profile("demo")``)."""
+    import yaml
+
+    return PROFILE_HEADER + yaml.safe_dump({"profile": name, **PROFILES[name]}, sort_keys=False)

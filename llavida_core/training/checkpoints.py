@@ -1,0 +1,81 @@
+"""Saved models of a run: the backbone's own save format plus ``llavida_training.json``.
+
+``llavida_training.json`` records the data options a model was trained with (layout, views, ablations,
+prompt variant), so a later prediction with other options is an error instead of silent garbage.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from llavida_core.errors import UserError
+from llavida_core.io import read_json, write_json
+
+TRAINING_FILE = "llavida_training.json"
+# Options that change what the model sees; a prediction must use the same ones. (``perception`` is not
+# here: the paper trains on GT objects and evaluates on detections. ``direct_ratio`` is a mixing ratio.)
+MATCHED_OPTIONS = ("layout", "views", "ablations", "prompt_variant", "answer_format")
+
+
+def save_model(loaded, directory, *, backbone: str, data_options: dict, stage: str, extra: dict | None = None):
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    model = loaded.model
+    if hasattr(model, "merge_and_unload"):  # a LoRA model: save merged full weights (loadable as is)
+        model = model.merge_and_unload()
+        loaded.model = model
+    loaded.save(directory)
+    write_json(directory / TRAINING_FILE, {"backbone": backbone, "stage": stage,
+                                           "data_options": data_options, **(extra or {})})
+
+
+def training_options(model_dir) -> dict | None:
+    path = Path(model_dir) / TRAINING_FILE
+    return read_json(path) if path.is_file() else None
+
+
+def check_options(model_dir, data_options: dict) -> None:
+    """Raise a UserError when the model was trained with other data options than ``data_options``."""
+    info = training_options(model_dir)
+    if info is None:
+        return  # not trained by llavida (e.g. a hub checkpoint): nothing to compare
+    trained = info.get("data_options", {})
+    for key in MATCHED_OPTIONS:
+        if key in trained and key in data_options and trained[key] != data_options[key]:
+            raise UserError(f"{Path(model_dir) / TRAINING_FILE}: model trained with {key}={trained[key]!r} "
+                            f"but the data uses {key}={data_options[key]!r}")
+
+
+def checkpoint_dirs(trainer_dir) -> list[Path]:
+    """``checkpoint-N`` folders, by step."""
+    trainer_dir = Path(trainer_dir)
+    if not trainer_dir.is_dir():
+        return []
+    found = [p for p in trainer_dir.iterdir() if p.is_dir() and re.fullmatch(r"checkpoint-\d+", p.name)]
+    return sorted(found, key=lambda p: int(p.name.split("-")[1]))
+
+
+def checkpoint_step(path) -> int:
+    return int(Path(path).name.split("-")[1])
+
+
+def load_checkpoint(backbone, checkpoint, *, base_dir, lora: bool, options=None):
+    """A Trainer checkpoint as a loaded backbone: full weights (processor saved beside them), or LoRA
+    adapters applied to the base model and merged."""
+    checkpoint = Path(checkpoint)
+    if not lora:
+        return backbone.load(str(checkpoint), options)
+    from peft import PeftModel
+
+    loaded = backbone.load(str(base_dir), options)
+    loaded.model = PeftModel.from_pretrained(loaded.model, str(checkpoint)).merge_and_unload()
+    loaded.model.eval()
+    return loaded
+
+
+def require_model_dir(path) -> Path:
+    path = Path(path)
+    if not path.is_dir():
+        raise UserError(f"model path not found: {path}")
+    return path

@@ -1,0 +1,84 @@
+"""The span-weighted SFT loss of §3.3: L = L_reason + λ (L_traj + L_meta).
+
+Per-token weights come from the span ids the backbone's ``encode`` aligned through image-token expansion
+(DESIGN.md "Loss spans"): reasoning 1, meta-action λ, trajectory λ, other assistant tokens 1, prompt and
+image tokens 0. The loss is Σ w·nll / Σ w over the *global* batch (every micro-batch of one optimizer
+step on every process), so gradient accumulation and several processes give the loss of one big batch.
+"""
+
+from __future__ import annotations
+
+from llavida_core.answer import SPAN_META, SPAN_NAMES, SPAN_PROMPT, SPAN_TRAJECTORY
+
+IGNORE_INDEX = -100
+
+
+def span_weights(span_ids, labels, lam: float):
+    """Weight per token (float32, same shape as ``span_ids``); 0 where ``labels`` is ignored."""
+    import torch
+
+    span_ids = torch.as_tensor(span_ids)
+    w = torch.ones(span_ids.shape, dtype=torch.float32)
+    w[(span_ids == SPAN_META) | (span_ids == SPAN_TRAJECTORY)] = float(lam)
+    w[span_ids == SPAN_PROMPT] = 0.0
+    if labels is not None:
+        w[torch.as_tensor(labels) == IGNORE_INDEX] = 0.0
+    return w
+
+
+def token_nll(logits, labels):
+    """Per-position negative log-likelihood of ``labels[:, 1:]`` under ``logits[:, :-1]`` (fp32)."""
+    import torch.nn.functional as F
+
+    targets = labels[:, 1:]
+    logits = logits[:, :-1].float()
+    nll = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1).clamp_min(0),
+                          reduction="none").view(targets.shape)
+    return nll * targets.ne(IGNORE_INDEX)
+
+
+def weighted_sum(logits, labels, weights):
+    """(Σ w·nll, Σ w) of one micro-batch, with ``weights`` aligned to ``labels`` (unshifted)."""
+    w = weights[:, 1:].to(logits.device).float()
+    nll = token_nll(logits, labels)
+    return (w * nll).sum(), w.sum()
+
+
+def weighted_loss(logits, labels, weights, normalizer=None):
+    """Σ w·nll / normalizer; ``normalizer`` = Σ w of the global batch (default: this batch's Σ w)."""
+    import torch
+
+    num, den = weighted_sum(logits, labels, weights)
+    norm = den if normalizer is None else torch.as_tensor(normalizer, dtype=num.dtype, device=num.device)
+    return num / norm.clamp_min(1e-12)
+
+
+def span_nll_means(logits, labels, span_ids) -> dict[str, float]:
+    """Mean nll per span name (for logging L_reason, L_meta, L_traj separately)."""
+    import torch
+
+    nll = token_nll(logits, labels).detach()
+    spans = torch.as_tensor(span_ids)[:, 1:].to(nll.device)
+    valid = labels[:, 1:].ne(IGNORE_INDEX)
+    out = {}
+    for span_id, name in SPAN_NAMES.items():
+        if span_id == SPAN_PROMPT:
+            continue
+        m = (spans == span_id) & valid
+        if m.any():
+            out[name] = float(nll[m].mean())
+    return out
+
+
+# ---------------------------------------------------------------- TPO (DPO objective, §3.4 eq. dpo)
+def sequence_logps(logits, labels):
+    """Σ log p of the answer tokens (labels != -100) per row: log π(y | V, I)."""
+    return -token_nll(logits, labels).sum(dim=-1)
+
+
+def dpo_loss(policy_chosen, policy_rejected, ref_chosen, ref_rejected, beta: float):
+    """-log σ(β (Δθ − Δref)) per pair, Δ = log π(y+) − log π(y−) (the paper's TPO loss, eq. dpo)."""
+    import torch.nn.functional as F
+
+    margin = (policy_chosen - policy_rejected) - (ref_chosen - ref_rejected)
+    return -F.logsigmoid(beta * margin)

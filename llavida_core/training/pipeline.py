@@ -1,0 +1,162 @@
+"""The stage runner of ``llavida train``: build -> sft -> pairs -> tpo -> eval, resumable.
+
+Each stage works in ``RUN/.partial/<dir>/`` (kept across a crash, so SFT resumes from its Trainer
+checkpoints there) and, on success, writes a ``COMPLETE`` marker into it and renames it to
+``RUN/<dir>/``. A stage whose ``RUN/<dir>/COMPLETE`` exists is skipped; a final directory therefore only
+ever holds a finished stage. ``RUN/config.yaml`` holds the resolved config; rerunning a run directory with
+another config is an error naming the first differing key.
+
+Several processes (torchrun / accelerate launch): every rank runs every stage function; a stage that is
+not distributed runs on rank 0 while the others wait, and only rank 0 renames and writes markers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from llavida_core.config import STAGES, RunConfig, dump_yaml, read_run_config
+from llavida_core.errors import UserError
+from llavida_core.io import write_json, write_text
+
+STAGE_DIRS = {"build": "dataset", "sft": "sft", "pairs": "pairs", "tpo": "tpo", "eval": "eval"}
+# Config sections each stage's output depends on (recorded in its marker).
+STAGE_INPUTS = {
+    "build": ("data", "seed"),
+    "sft": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft"),
+    "pairs": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft", "tpo"),
+    "tpo": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft", "tpo"),
+    "eval": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft", "tpo", "eval"),
+}
+MARKER = "COMPLETE"
+
+
+def rank() -> int:
+    return int(os.environ.get("RANK", "0"))
+
+
+def world() -> int:
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def is_main() -> bool:
+    return rank() == 0
+
+
+def barrier() -> None:
+    if world() > 1:
+        from accelerate import PartialState
+
+        PartialState().wait_for_everyone()
+
+
+def parse_stages(text: str | None) -> list[str]:
+    if not text:
+        return list(STAGES)
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    bad = [s for s in names if s not in STAGES]
+    if bad:
+        raise UserError(f"--stages: unknown stage {bad[0]!r}; known: {', '.join(STAGES)}")
+    return [s for s in STAGES if s in names]  # always in pipeline order
+
+
+def config_digest(config: RunConfig, stage: str) -> str:
+    data = config.to_dict()
+    part = {k: data.get(k) for k in STAGE_INPUTS[stage]}
+    return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def first_difference(a: Any, b: Any, path: str = "") -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for key in list(a) + [k for k in b if k not in a]:
+            d = first_difference(a.get(key), b.get(key), f"{path}.{key}" if path else key)
+            if d:
+                return d
+        return None
+    return None if a == b else (path or "(top level)")
+
+
+@dataclass
+class Context:
+    """What a stage function gets: the run, its config, and where to write."""
+
+    run_dir: Path
+    config: RunConfig
+    work: Path = Path()  # this stage's partial directory (write here)
+    state: dict = field(default_factory=dict)  # shared between stages of one invocation (loaded objects)
+
+    def final(self, stage: str) -> Path:
+        return self.run_dir / STAGE_DIRS[stage]
+
+    def complete(self, stage: str) -> bool:
+        return (self.final(stage) / MARKER).is_file()
+
+
+StageFn = Callable[[Context], None]
+
+
+class Pipeline:
+    def __init__(self, run_dir, config: RunConfig, stages: dict[str, StageFn], *,
+                 distributed: tuple[str, ...] = ("sft", "tpo")):
+        self.ctx = Context(Path(run_dir), config)
+        self.stages = stages
+        self.distributed = distributed
+
+    def write_config(self) -> None:
+        path = self.ctx.run_dir / "config.yaml"
+        if path.is_file():
+            old = read_run_config(path).to_dict()
+            diff = first_difference(old, self.ctx.config.to_dict())
+            if diff:
+                raise UserError(f"{path}: this run was made with another config (first difference: {diff}); "
+                                f"use a new --output")
+            return
+        if is_main():
+            write_text(path, dump_yaml(self.ctx.config))
+
+    def run(self, names: list[str], *, log: Callable[[str], None] = print) -> dict[str, str]:
+        """Run the named stages in order; returns ``{stage: "done"|"skipped"}``."""
+        self.ctx.run_dir.mkdir(parents=True, exist_ok=True)
+        self.write_config()
+        barrier()
+        status = {}
+        for name in names:
+            if self.ctx.complete(name):
+                marker = json.loads((self.ctx.final(name) / MARKER).read_text())
+                if marker.get("config") != config_digest(self.ctx.config, name):
+                    raise UserError(f"{self.ctx.final(name)}: made with another config; use a new --output")
+                log(f"[{name}] complete, skipped ({self.ctx.final(name)})")
+                status[name] = "skipped"
+                continue
+            work = self.ctx.run_dir / ".partial" / STAGE_DIRS[name]
+            if is_main():
+                work.mkdir(parents=True, exist_ok=True)
+            barrier()
+            self.ctx.work = work
+            log(f"[{name}] running in {work}")
+            if name in self.distributed or is_main():
+                self.stages[name](self.ctx)
+            barrier()
+            if is_main():
+                self.finish(name, work)
+            barrier()
+            status[name] = "done"
+            log(f"[{name}] done -> {self.ctx.final(name)}")
+        return status
+
+    def finish(self, name: str, work: Path) -> None:
+        write_json(work / MARKER, {"stage": name, "config": config_digest(self.ctx.config, name)})
+        final = self.ctx.final(name)
+        if final.exists():  # an incomplete leftover can only come from a manual edit; never a finished stage
+            shutil.rmtree(final)
+        os.replace(work, final)
+        try:
+            (self.ctx.run_dir / ".partial").rmdir()
+        except OSError:
+            pass

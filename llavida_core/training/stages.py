@@ -1,0 +1,144 @@
+"""The five stages of ``llavida train`` wired onto the :class:`~llavida_core.training.pipeline.Pipeline`,
+and the :class:`Runtime` they share (registry, backbone, dataset, loaded models)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from llavida_core.config import RunConfig
+from llavida_core.errors import UserError
+from llavida_core.io import write_json
+from llavida_core.training.pipeline import Context, Pipeline, is_main
+
+
+EVAL_VARIANT = "perception_eval"  # RUN/dataset/<this>: the eval split built with eval.perception
+
+
+class Runtime:
+    """What stages share within one invocation; everything is loaded lazily."""
+
+    def __init__(self, ctx: Context, registry, *, callbacks: dict | None = None):
+        self.ctx = ctx
+        self.registry = registry
+        self.config: RunConfig = ctx.config
+        self.backbone = registry.backbone(self.config.backbone)
+        self.backbone_options = self.backbone.parse_options(dict(self.config.backbone_options)) \
+            if hasattr(self.backbone, "parse_options") else None
+        self._callbacks = callbacks or {}
+        self._dataset = None
+        self._samples: dict = {}
+
+    # ---------------------------------------------------------------- data
+    def dataset(self):
+        from llavida_core.training.data import DatasetDir
+
+        if self._dataset is None:
+            self._dataset = DatasetDir(self.ctx.final("build"))
+        return self._dataset
+
+    def eval_dataset(self):
+        """The dataset the eval stage scores: the perception variant when one was built, else the main one."""
+        from llavida_core.training.data import DatasetDir
+
+        variant = self.ctx.final("build") / EVAL_VARIANT
+        return DatasetDir(variant) if variant.is_dir() else self.dataset()
+
+    def samples(self, split: str, limit: int | None = None, *, evaluation: bool = False):
+        from llavida_core.training.data import load_samples
+
+        ds = self.eval_dataset() if evaluation else self.dataset()
+        if not ds.has_split(split):
+            return []
+        key = (split, evaluation)
+        if key not in self._samples:
+            self._samples[key] = load_samples(ds, split)
+        rows = self._samples[key]
+        return rows[:limit] if limit is not None else rows
+
+    # ---------------------------------------------------------------- models
+    def initial_model(self):
+        cfg = self.config
+        if cfg.preset is not None:
+            return self.backbone.preset(cfg.preset, seed=cfg.seed, options=self.backbone_options)
+        return self.backbone.load(cfg.model, self.backbone_options)
+
+    def base_model_dir(self, loaded, work: Path):
+        """Where LoRA checkpoints find their base weights (None for full fine-tuning)."""
+        if self.config.sft.finetune != "lora":
+            return None
+        if self.config.model is not None:
+            return Path(self.config.model)
+        base = work / "base"
+        if is_main() and not (base / "config.json").is_file():
+            loaded.save(base)
+        return base
+
+    def load_stage_model(self, stage: str):
+        from llavida_core.training.checkpoints import check_options
+
+        model_dir = self.ctx.final(stage) / "model"
+        if not model_dir.is_dir():
+            raise UserError(f"{model_dir} not found: run the {stage} stage first")
+        check_options(model_dir, self.dataset().options)
+        return self.backbone.load(str(model_dir), self.backbone_options)
+
+    def reward(self):
+        return self.registry.reward(self.config.tpo.reward)
+
+    def callbacks(self, stage: str) -> list:
+        return list(self._callbacks.get(stage, ()))
+
+
+def run_build(ctx: Context) -> None:
+    """Synthetic nuScenes (when no dataroot is given) + the NuScenes-TP dataset directory."""
+    from llavida_core.data.builder import BuildOptions, build_dataset
+
+    cfg = ctx.config
+    rt: Runtime = ctx.state["runtime"]
+    dataroot = cfg.data.dataroot
+    if dataroot is None:
+        dataroot = ctx.run_dir / "synthetic"
+        if not (dataroot / "COMPLETE").is_file():
+            from llavida_core.data.synth import synthesize
+
+            syn = cfg.data.synthetic
+            stage = ctx.run_dir / ".partial" / "synthetic"
+            if stage.exists():
+                shutil.rmtree(stage)
+            summary = synthesize(stage, scenes=syn.scenes, version=cfg.data.version, seed=syn.seed,
+                                 density=syn.density, image_size=tuple(syn.image_size), progress=True)
+            write_json(stage / "COMPLETE", {"synthesize": {k: summary[k] for k in ("version", "seed", "density",
+                                                                                 "splits")}})
+            if dataroot.exists():
+                shutil.rmtree(dataroot)
+            stage.rename(dataroot)
+    elif not Path(dataroot).is_dir():
+        raise UserError(f"--dataroot not found: {dataroot}")
+    from pydantic import ValidationError
+
+    try:
+        options = BuildOptions(**cfg.data.options)
+    except ValidationError as err:  # name the key
+        first = err.errors()[0]
+        raise UserError(f"data.options.{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+    summary = build_dataset(dataroot, cfg.data.version, ctx.work, split="all", options=options,
+                            overwrite=True, registry=rt.registry)
+    if cfg.eval.perception != "gt":  # the evaluation variant: same prompts, objects from the detector
+        variant = options.model_copy(update={"perception": cfg.eval.perception,
+                                             "perception_options": dict(cfg.eval.perception_options)})
+        summary["perception_eval"] = build_dataset(dataroot, cfg.data.version, ctx.work / EVAL_VARIANT,
+                                                   split=cfg.eval.split, options=variant, overwrite=True,
+                                                   registry=rt.registry)
+    write_json(ctx.work / "build_summary.json", summary)
+
+
+def make_pipeline(run_dir, config: RunConfig, registry, *, callbacks: dict | None = None) -> Pipeline:
+    from llavida_core.training.eval_stage import run_eval
+    from llavida_core.training.sft import run_sft
+    from llavida_core.training.tpo import run_pairs, run_tpo
+
+    pipeline = Pipeline(run_dir, config, {"build": run_build, "sft": run_sft, "pairs": run_pairs, "tpo": run_tpo,
+                                          "eval": run_eval})
+    pipeline.ctx.state["runtime"] = Runtime(pipeline.ctx, registry, callbacks=callbacks)
+    return pipeline

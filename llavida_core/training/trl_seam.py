@@ -1,0 +1,276 @@
+"""The one module that touches transformers' ``Trainer`` (pinned: transformers 5.27.1, trl 1.20.0).
+
+Two ``Trainer`` subclasses, overriding only public, documented extension points
+(``get_batch_samples``, ``compute_loss``, ``create_optimizer``, ``loss_is_scaled_for_ga``):
+
+- :class:`WeightedSFTTrainer`: the span-weighted loss of §3.3, normalised by Σw of the global batch
+  (all micro-batches of an optimizer step on all processes), so gradient accumulation and DDP/FSDP/ZeRO
+  give the loss of one big batch.
+- :class:`PairwiseDPOTrainer`: the TPO loss of §3.4 on pairs encoded by *our* backbone ``encode`` with
+  reference log-probs computed beforehand from the explicitly loaded SFT checkpoint. We do not use
+  ``trl.DPOTrainer``: it re-tokenises prompts with the processor's own path (our custom processors and
+  image tilers would have to match it token for token), refuses precomputed reference log-probs for vision
+  data, and rebuilds the reference from ``config._name_or_path`` when none is given (STACK.md).
+
+Everything here is the Trainer's machinery: checkpoints every ``save_steps``, ``resume_from_checkpoint``,
+LR schedule, progress bar, torchrun/accelerate process groups.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any, ClassVar
+
+import torch
+from transformers import Trainer, TrainerCallback, TrainingArguments
+
+from llavida_core.training.loss import dpo_loss, sequence_logps, weighted_sum
+
+_WRAPPER_PARTS = re.compile(r"(^|\.)(base_model\.model|_fsdp_wrapped_module|_checkpoint_wrapped_module|module)\.")
+
+
+def bf16_supported() -> bool:
+    return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+
+
+def world_size() -> int:
+    import os
+
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
+def grad_accum_steps(global_batch: int, per_device_batch: int, processes: int) -> int:
+    """Gradient-accumulation steps that make ``global_batch`` from ``per_device_batch`` x ``processes``."""
+    per_step = per_device_batch * processes
+    if global_batch % per_step:
+        from llavida_core.errors import UserError
+
+        raise UserError(f"global_batch {global_batch} is not a multiple of per_device_batch {per_device_batch}"
+                        f" x {processes} processes")
+    return global_batch // per_step
+
+
+def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None = None) -> TrainingArguments:
+    """TrainingArguments from a :class:`llavida_core.config.TrainCommon`; bf16 only where the GPU has it."""
+    cuda = torch.cuda.is_available()
+    bf16 = bf16_supported() if cfg.bf16 == "auto" else bool(cfg.bf16)
+    kwargs: dict[str, Any] = {}
+    if cfg.max_steps is not None:
+        kwargs["max_steps"] = cfg.max_steps
+    return TrainingArguments(
+        output_dir=str(output_dir),
+        per_device_train_batch_size=cfg.per_device_batch,
+        gradient_accumulation_steps=grad_accum_steps(cfg.global_batch, cfg.per_device_batch, world_size()),
+        num_train_epochs=float(cfg.epochs),
+        learning_rate=cfg.lr_llm,
+        lr_scheduler_type=cfg.lr_scheduler,
+        warmup_steps=cfg.warmup_ratio,  # a float < 1 is a ratio of the total steps in transformers 5
+        weight_decay=cfg.weight_decay,
+        max_grad_norm=cfg.max_grad_norm,
+        logging_steps=cfg.logging_steps,
+        save_strategy="steps",
+        save_steps=cfg.save_steps,
+        save_total_limit=cfg.save_total_limit,
+        bf16=bf16,
+        activation_checkpointing=False,  # STACK.md: trl's default; ~15x slower steps on CPU and nothing saved here
+        use_cpu=not cuda,
+        seed=seed,
+        data_seed=seed,
+        report_to=[],
+        remove_unused_columns=False,
+        label_names=["labels"],
+        dataloader_num_workers=0,
+        ddp_find_unused_parameters=False,
+        average_tokens_across_devices=False,  # we gather Σw ourselves (get_batch_samples)
+        disable_tqdm=disable_tqdm,
+        **kwargs,
+    )
+
+
+def _clean_name(name: str) -> str:
+    return _WRAPPER_PARTS.sub(r"\1", name)
+
+
+def module_part(module_keys, name: str) -> str:
+    """vision / projector / language by the *longest* matching prefix (a projector can sit inside the
+    vision tower's prefix, as Qwen2.5-VL's ``model.visual.merger.`` does); unmatched names are language."""
+    name = _clean_name(name)
+    best, part = -1, "language"
+    for candidate in ("vision", "projector", "language"):
+        for prefix in getattr(module_keys, candidate):
+            if name.startswith(prefix) and len(prefix) > best:
+                best, part = len(prefix), candidate
+    return part
+
+
+def parameter_groups(model, module_keys, *, lr_llm: float, lr_vision: float, lr_projector: float | None,
+                     weight_decay: float = 0.0) -> list[dict]:
+    """Optimizer groups by module part (vision / projector / language), each with its own learning rate."""
+    lrs = {"vision": lr_vision, "projector": lr_llm if lr_projector is None else lr_projector,
+           "language": lr_llm}
+    groups: dict[str, list] = {"vision": [], "projector": [], "language": []}
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        part = module_part(module_keys, name)
+        groups[part].append(param)
+    return [{"params": ps, "lr": lrs[part], "weight_decay": weight_decay, "name": part}
+            for part, ps in groups.items() if ps]
+
+
+class _GroupedOptimizerMixin:
+    """``create_optimizer`` with one learning rate per module part (the paper's LLM / vision rates)."""
+
+    module_keys = None
+    lr_parts: ClassVar[dict] = {}
+
+    def create_optimizer(self, model=None):
+        if self.optimizer is None:
+            opt_model = self.model if model is None else model
+            groups = parameter_groups(opt_model, self.module_keys, weight_decay=self.args.weight_decay,
+                                      **self.lr_parts)
+            self.optimizer = torch.optim.AdamW(groups, betas=(self.args.adam_beta1, self.args.adam_beta2),
+                                               eps=self.args.adam_epsilon)
+        return self.optimizer
+
+
+class WeightedSFTTrainer(_GroupedOptimizerMixin, Trainer):
+    """Σ w·nll / Σ w over the global batch. Batches carry ``labels`` and ``loss_weights`` (unshifted)."""
+
+    loss_is_scaled_for_ga = True  # compute_loss divides by the Σw of the whole accumulated global batch
+
+    def get_batch_samples(self, epoch_iterator, num_batches, device):
+        batches = []
+        for _ in range(num_batches):
+            try:
+                batches.append(next(epoch_iterator))
+            except StopIteration:
+                break
+        total = torch.zeros((), dtype=torch.float64)
+        for batch in batches:
+            total += batch["loss_weights"][:, 1:].double().sum()
+        total = total.to(device)
+        if self.args.world_size > 1:
+            total = self.accelerator.gather(total.reshape(1)).sum()
+        return batches, total.float()
+
+    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+        inputs = dict(inputs)
+        labels = inputs.pop("labels")
+        weights = inputs.pop("loss_weights")
+        inputs.pop("span_ids", None)
+        outputs = model(**inputs)
+        num, den = weighted_sum(outputs.logits, labels, weights)
+        if model.training and num_items_in_batch is not None:
+            # DDP/FSDP average gradients over processes; undo that so the global Σw is the only divisor.
+            loss = num / num_items_in_batch.to(num.device).clamp_min(1e-12) * self.accelerator.num_processes
+        else:
+            loss = num / den.clamp_min(1e-12)
+        return (loss, outputs) if return_outputs else loss
+
+
+class PairwiseDPOTrainer(_GroupedOptimizerMixin, Trainer):
+    """TPO: batches hold chosen rows then rejected rows, and ``ref_logps`` (B, 2) from the reference."""
+
+    loss_is_scaled_for_ga = False  # a mean over pairs; the Trainer divides by the accumulation steps
+    beta: float = 0.1
+
+    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+        inputs = dict(inputs)
+        labels = inputs.pop("labels")
+        ref = inputs.pop("ref_logps")
+        inputs.pop("span_ids", None)
+        inputs.pop("loss_weights", None)
+        outputs = model(**inputs)
+        logps = sequence_logps(outputs.logits, labels)
+        n = ref.shape[0]
+        ref = ref.to(logps.device, logps.dtype)
+        losses = dpo_loss(logps[:n], logps[n:], ref[:, 0], ref[:, 1], self.beta)
+        loss = losses.mean()
+        if model.training:
+            margin = ((logps[:n] - logps[n:]) - (ref[:, 0] - ref[:, 1])).detach()
+            self._pair_stats.append((float((margin > 0).float().mean()), float(margin.mean())))
+        return (loss, outputs) if return_outputs else loss
+
+    _pair_stats: ClassVar[list] = []  # replaced per instance by make_trainer
+
+    def log(self, logs, start_time=None):
+        if self._pair_stats and "loss" in logs:
+            acc, margin = zip(*self._pair_stats)
+            logs = {**logs, "reward_accuracy": sum(acc) / len(acc), "margin": sum(margin) / len(margin)}
+            self._pair_stats.clear()
+        return super().log(logs, start_time)
+
+
+class StopAfterSteps(TrainerCallback):
+    """Stops training after ``n`` optimizer steps (tests simulate a killed run with it)."""
+
+    def __init__(self, n: int, exc: type[BaseException] = KeyboardInterrupt):
+        self.n, self.exc = n, exc
+
+    def on_save(self, args, state, control, **kwargs):
+        if state.global_step >= self.n:
+            raise self.exc(f"stopped after step {state.global_step}")
+
+
+def make_trainer(kind: str, *, model, args: TrainingArguments, dataset, collator, module_keys, lr_parts: dict,
+                 processor=None, callbacks=(), beta: float = 0.1) -> Trainer:
+    cls = {"sft": WeightedSFTTrainer, "dpo": PairwiseDPOTrainer}[kind]
+    trainer = cls(model=model, args=args, train_dataset=dataset, data_collator=collator,
+                  processing_class=processor, callbacks=list(callbacks))
+    trainer.module_keys = module_keys
+    trainer.lr_parts = dict(lr_parts)
+    if kind == "dpo":
+        trainer.beta = beta
+        trainer._pair_stats = []
+    return trainer
+
+
+def restore_weights(model, checkpoint) -> None:
+    """Load a checkpoint's weights through ``from_pretrained`` (with the model's key conversion).
+
+    transformers 5.27's resume path loads ``model.safetensors`` with a plain ``load_state_dict``, but
+    ``save_pretrained`` writes some models (Qwen2.5-VL) in their original hub key layout: every key then
+    misses and the run silently resumes from the *initial* weights (tests/test_train_cli.py caught it).
+    """
+    if hasattr(model, "peft_config"):
+        return  # adapters resume through peft's own loader
+    fresh = type(model).from_pretrained(str(checkpoint), dtype=next(model.parameters()).dtype)
+    missing, _ = model.load_state_dict(fresh.state_dict(), strict=False)
+    if missing:
+        raise RuntimeError(f"checkpoint {checkpoint} lacks {len(missing)} weights, e.g. {missing[0]}")
+
+
+def train(trainer: Trainer, output_dir):
+    """``trainer.train()``, resuming from the last checkpoint in ``output_dir`` if there is one.
+
+    Returns ``(TrainOutput, checkpoint resumed from or None)``."""
+    import logging
+
+    resume = last_checkpoint(output_dir)
+    if resume is None:
+        return trainer.train(), None
+    restore_weights(trainer.model, resume)
+    log = logging.getLogger("transformers.trainer")
+    level = log.level
+    log.setLevel(logging.ERROR)  # its own (failed) weight load warns about every key; weights are restored above
+    try:
+        return trainer.train(resume_from_checkpoint=resume), resume
+    finally:
+        log.setLevel(level)
+
+
+def last_checkpoint(output_dir) -> str | None:
+    import os
+
+    from transformers.trainer_utils import get_last_checkpoint
+
+    return get_last_checkpoint(str(output_dir)) if os.path.isdir(output_dir) else None
+
+
+def total_steps(num_samples: int, cfg, processes: int) -> int:
+    if cfg.max_steps is not None:
+        return cfg.max_steps
+    per_step = cfg.global_batch
+    return max(1, math.ceil(num_samples / per_step) * math.ceil(cfg.epochs))

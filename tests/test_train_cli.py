@@ -1,0 +1,219 @@
+"""`llavida train` end to end on the test preset: outputs, resume, a killed run, 2 processes, errors."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from llavida_core.cli import main
+from llavida_core.config import resolve
+from llavida_core.plugins import load_registry
+
+pytestmark = pytest.mark.slow
+SFT_STEPS = 4  # the test profile's sft.max_steps
+
+
+def _weights(checkpoint_dir: Path) -> dict:
+    from safetensors.torch import load_file
+
+    return load_file(str(checkpoint_dir / "model.safetensors"))
+
+
+def _exit_code(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    return exc.value.code, capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "run"
+    try:
+        main(["train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(out)])
+    except SystemExit as exc:  # typer's standalone mode exits 0 on success
+        assert exc.code in (0, None)
+    return out
+
+
+def _copy_built(run_dir: Path, dest: Path) -> Path:
+    """A new run directory sharing the built dataset (same config, so the build stage is skipped)."""
+    dest.mkdir(parents=True)
+    shutil.copy(run_dir / "config.yaml", dest / "config.yaml")
+    shutil.copytree(run_dir / "dataset", dest / "dataset")
+    return dest
+
+
+def test_outputs_of_a_full_run(run_dir):
+    for sub in ("dataset/metadata.json", "sft/model/config.json", "sft/model/llavida_training.json",
+                "sft/selection.json", "pairs/pairs.jsonl", "pairs/summary.json", "tpo/model/config.json",
+                "eval/report.json", "eval/report.md", "eval/sft_answers.jsonl", "eval/tpo_answers.jsonl"):
+        assert (run_dir / sub).is_file(), sub
+    cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert cfg["profile"] == "test" and cfg["backbone"] == "qwen25vl" and cfg["sft"]["lambda_weight"] == 1.2
+    report = json.loads((run_dir / "eval" / "report.json").read_text())
+    assert set(report) == {"stages", "baselines", "pairs", "perception", "sft_checkpoint"}
+    assert set(report["stages"]) == {"sft", "tpo"} and "constant-velocity" in report["baselines"]
+    assert set(report["pairs"]) == {"count", "dropped", "mean_gap_m", "rejected_unparsed"}
+    assert report["perception"] == "gt" and report["sft_checkpoint"].startswith("checkpoint-")
+    cv = report["baselines"]["constant-velocity"]
+    assert cv["uniad"]["l2"]["avg"] > 0 and cv["coverage"]["complete"]
+    for stage in ("sft", "tpo"):
+        cov = report["stages"][stage]["coverage"]  # unparsed answers are counted, not fatal
+        n = len((run_dir / "eval" / f"{stage}_answers.jsonl").read_text().splitlines())
+        scored = (report["stages"][stage]["uniad"] or {}).get("num_samples", 0)
+        assert scored + cov["unparsed"] + cov["missing"] == n == 8
+    summary = json.loads((run_dir / "sft" / "train_summary.json").read_text())
+    assert summary["steps"] == SFT_STEPS and summary["tokens_per_s"] > 0
+    selection = json.loads((run_dir / "sft" / "selection.json").read_text())
+    assert selection["criterion"] == "val_l2" and len(selection["candidates"]) == 2
+    trained = json.loads((run_dir / "sft" / "model" / "llavida_training.json").read_text())
+    assert trained["data_options"]["layout"] == "schema_first"
+    assert "## Figures" in (run_dir / "eval" / "report.md").read_text() or \
+        "constant-velocity" in (run_dir / "eval" / "report.md").read_text()
+
+
+def test_rerun_skips_every_complete_stage(run_dir, capsys):
+    before = (run_dir / "eval" / "report.json").read_bytes()
+    code, err = _exit_code(["train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(run_dir)], capsys)
+    assert code in (0, None)
+    assert err.count("complete, skipped") == 5
+    assert (run_dir / "eval" / "report.json").read_bytes() == before
+
+
+def test_killed_sft_resumes_from_its_checkpoint_and_matches(run_dir, tmp_path):
+    from llavida_core.commands.train_cmd import run
+    from llavida_core.training.trl_seam import StopAfterSteps
+
+    dest = _copy_built(run_dir, tmp_path / "run")
+    cfg = resolve(overrides={"backbone": "qwen25vl", "preset": "test"})
+    registry = load_registry()
+    with pytest.raises(KeyboardInterrupt):
+        run(dest, cfg, registry, ["build", "sft"], callbacks={"sft": [StopAfterSteps(2)]})
+    assert not (dest / "sft").exists()
+    assert (dest / ".partial" / "sft" / "trainer" / "checkpoint-2").is_dir()
+    assert run(dest, cfg, registry, ["build", "sft"]) == {"build": "skipped", "sft": "done"}
+    summary = json.loads((dest / "sft" / "train_summary.json").read_text())
+    assert summary["resumed_from"] == "checkpoint-2" and summary["steps"] == SFT_STEPS
+    final = f"checkpoint-{SFT_STEPS}"
+    a, b = _weights(dest / "sft" / "trainer" / final), _weights(run_dir / "sft" / "trainer" / final)
+    for key in a:
+        assert torch.allclose(a[key], b[key], atol=1e-6), key
+
+
+def test_two_process_cpu_sft_matches_one_process(run_dir, tmp_path):
+    """torchrun --nproc_per_node 2 (gloo): per-device 1 x 2 ranks == 1 process with 2 accumulation steps."""
+    dest = _copy_built(run_dir, tmp_path / "run")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "llavida_core.cli", "train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(dest),
+           "--stages", "build,sft"]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=240, check=False)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((dest / "sft" / "train_summary.json").read_text())
+    assert summary["processes"] == 2 and summary["steps"] == SFT_STEPS
+    final = f"checkpoint-{SFT_STEPS}"
+    a, b = _weights(dest / "sft" / "trainer" / final), _weights(run_dir / "sft" / "trainer" / final)
+    for key in a:
+        assert torch.allclose(a[key], b[key], atol=1e-5, rtol=1e-4), key
+
+
+def test_tpo_trains_on_pairs_with_vision_frozen(run_dir, tmp_path):
+    """Hand-made pairs (GT answer vs a shifted one): the language model moves, the vision tower does not."""
+    import numpy as np
+
+    from llavida_core.answer import format_answer, parse_answer
+    from llavida_core.training.data import DatasetDir, load_samples
+    from llavida_core.training.pairs import write_pairs
+    from llavida_core.training.pipeline import Pipeline
+    from llavida_core.training.stages import Runtime
+    from llavida_core.training.tpo import run_tpo
+
+    dest = _copy_built(run_dir, tmp_path / "run")
+    shutil.copytree(run_dir / "sft", dest / "sft")
+    samples = load_samples(DatasetDir(dest / "dataset"), "train")[:4]
+    rows = []
+    for s in samples:
+        gt = parse_answer(s.answer)
+        rows.append({"sample_token": s.token, "prompt": s.messages, "images": s.image_paths, "chosen": s.answer,
+                     "rejected": format_answer(gt.trajectory + np.array([3.0, 0.0]), gt.meta_actions, direct=True),
+                     "chosen_d": 0.0, "rejected_d": 3.0, "k": 2, "num_parsed": 2, "seed": 0})
+    (dest / "pairs").mkdir()
+    write_pairs(dest / "pairs" / "pairs.jsonl", rows)
+    cfg = resolve(overrides={"backbone": "qwen25vl", "preset": "test"})
+    pipe = Pipeline(dest, cfg, {})
+    pipe.ctx.state["runtime"] = Runtime(pipe.ctx, load_registry())
+    pipe.ctx.work = dest / ".partial" / "tpo"
+    pipe.ctx.work.mkdir(parents=True)
+    (dest / "pairs" / "COMPLETE").write_text("{}")
+    run_tpo(pipe.ctx)
+    summary = json.loads((pipe.ctx.work / "train_summary.json").read_text())
+    assert summary["pairs"] == 4 and summary["steps"] == cfg.tpo.max_steps
+    assert summary["model"]["frozen_parts"] == ["vision"]
+    before, after = _weights(dest / "sft" / "model"), _weights(pipe.ctx.work / "model")
+    # saved in the hub layout (visual.*, model.layers.*) or transformers 5's (model.visual.*, ...)
+    vision = [k for k in before if "visual." in k and "merger" not in k]
+    language = [k for k in before if "layers." in k and "visual" not in k]
+    assert vision and all(torch.equal(before[k], after[k]) for k in vision)
+    assert any(not torch.equal(before[k], after[k]) for k in language)
+    logs = [entry for entry in summary["log"] if "reward_accuracy" in entry]
+    assert logs and 0.0 <= logs[0]["reward_accuracy"] <= 1.0
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--backbone", "nope", "--preset", "test"], "unknown backbone 'nope'"),
+    (["--backbone", "qwen25vl", "--model", "/does/not/exist"], "model path not found"),
+    (["--backbone", "qwen25vl"], "--preset"),
+    (["--backbone", "qwen25vl", "--preset", "test", "--model", "x/y"], "not both"),
+    (["--backbone", "qwen25vl", "--preset", "test", "--stages", "sft,foo"], "'foo'"),
+    (["--backbone", "qwen25vl", "--preset", "test", "--dataroot", "/no/such/root"], "--dataroot not found"),
+])
+def test_bad_input_is_one_line_exit_2(argv, needle, capsys, tmp_path):
+    code, err = _exit_code(["train", *argv, "--output", str(tmp_path / "r")], capsys)
+    assert code == 2 and needle in err and err.strip().count("\n") == 0
+    assert not (tmp_path / "r").exists()
+
+
+def test_bad_config_key_names_the_key(capsys, tmp_path):
+    bad = tmp_path / "run.yaml"
+    bad.write_text("sft:\n  learning_rate: 0.1\n")
+    code, err = _exit_code(["train", "--backbone", "qwen25vl", "--preset", "test", "--config", str(bad),
+                            "--output", str(tmp_path / "r")], capsys)
+    assert code == 2 and "sft.learning_rate" in err and err.strip().count("\n") == 0
+
+
+def test_cli_exit_code_in_a_real_process(tmp_path):
+    res = subprocess.run([sys.executable, "-m", "llavida_core.cli", "train", "--backbone", "nope", "--preset",
+                          "test", "--output", str(tmp_path / "r")], capture_output=True, text=True, timeout=120,
+                         check=False)
+    assert res.returncode == 2 and res.stderr.strip().startswith("error: unknown backbone")
+    assert "Traceback" not in res.stderr
+
+
+def test_eval_perception_bevformer_builds_an_evaluation_variant(run_dir, tmp_path, capsys):
+    from nuscenes.nuscenes import NuScenes
+
+    from llavida_plugins.perception_bevformer.noisy import NoiseConfig, make_noisy_detections
+
+    nusc = NuScenes(version="v1.0-mini", dataroot=str(run_dir / "synthetic"), verbose=False)
+    det = tmp_path / "results_nusc.json"
+    det.write_text(json.dumps(make_noisy_detections(nusc, config=NoiseConfig(missing_samples=0), seed=1)))
+    out = tmp_path / "run_bev"
+    code, err = _exit_code(["train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(out),
+                            "--stages", "build,eval", "--eval-perception", "bevformer", "--detections", str(det)],
+                           capsys)
+    assert code in (0, None), err
+    report = json.loads((out / "eval" / "report.json").read_text())
+    assert report["perception"] == f"bevformer:{det.resolve()}"
+    meta = json.loads((out / "dataset" / "perception_eval" / "metadata.json").read_text())
+    assert meta["options"]["perception"] == report["perception"]
+    train_meta = json.loads((out / "dataset" / "metadata.json").read_text())
+    assert train_meta["options"]["perception"] == "gt"  # training stays on gt
+    code, err = _exit_code(["train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(tmp_path / "x"),
+                            "--detections", str(det)], capsys)
+    assert code == 2 and "--eval-perception" in err

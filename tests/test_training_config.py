@@ -1,0 +1,96 @@
+"""Run configs: defaults are the paper's, profiles, YAML round trip, strict keys."""
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from llavida_core.config import PROFILES, RunConfig, dump_yaml, read_run_config, resolve
+from llavida_core.errors import UserError
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+
+def test_defaults_are_the_papers_values():
+    c = RunConfig()
+    assert (c.sft.lr_llm, c.sft.lr_vision, c.sft.epochs, c.sft.per_device_batch, c.sft.global_batch) == \
+        (5e-7, 5e-8, 3, 1, 4)
+    assert c.sft.lambda_weight == 1.2 and c.sft.select == "val_l2"
+    assert (c.tpo.k, c.tpo.temperature, c.tpo.beta, c.tpo.lr_llm, c.tpo.epochs, c.tpo.freeze_vision) == \
+        (16, 1.5, 0.1, 5e-7, 1, True)
+    assert c.tpo.reward == "l2" and c.tpo.unparsed == "worst" and c.tpo.max_answer_words is None
+
+
+def test_yaml_round_trip(tmp_path):
+    c = resolve(overrides={"backbone": "qwen25vl", "preset": "tiny", "seed": 3})
+    assert c.profile == "demo" and c.seed == 3 and c.sft.max_steps == PROFILES["demo"]["sft"]["max_steps"]
+    path = tmp_path / "config.yaml"
+    path.write_text(dump_yaml(c))
+    assert read_run_config(path) == c
+    assert dump_yaml(read_run_config(path)) == dump_yaml(c)
+
+
+def test_layers_merge_in_order(tmp_path):
+    f = tmp_path / "run.yaml"
+    f.write_text(yaml.safe_dump({"sft": {"lr_llm": 1e-4}, "data": {"options": {"views": "all"}}, "seed": 7}))
+    c = resolve(file=f, overrides={"backbone": "qwen25vl", "preset": "tiny", "seed": 9})
+    assert c.sft.lr_llm == 1e-4  # file over profile
+    assert c.sft.max_steps == PROFILES["demo"]["sft"]["max_steps"]  # profile kept where the file is silent
+    assert c.data.options["views"] == "all" and c.data.options["layout"] == "schema_first"
+    assert c.seed == 9  # flags over the file
+
+
+def test_model_path_uses_the_paper_profile():
+    c = resolve(overrides={"backbone": "qwen25vl", "model": "/some/where"})
+    assert c.profile == "paper" and c.sft.lr_llm == 5e-7 and c.preset is None
+
+
+@pytest.mark.parametrize("content, needle", [
+    ({"sft": {"learning_rate": 1}}, "sft.learning_rate"),
+    ({"bogus": 1}, "bogus"),
+    ({"tpo": {"k": 1}}, "tpo.k"),
+    ({"tpo": {"freeze_vision": False}}, "lr_vision"),
+])
+def test_bad_keys_are_one_line_user_errors(tmp_path, content, needle):
+    f = tmp_path / "run.yaml"
+    f.write_text(yaml.safe_dump(content))
+    with pytest.raises(UserError) as err:
+        resolve(file=f)
+    assert needle in str(err.value) and "\n" not in str(err.value)
+
+
+def test_unreadable_files(tmp_path):
+    with pytest.raises(UserError, match="not found"):
+        resolve(file=tmp_path / "nope.yaml")
+    (tmp_path / "bad.yaml").write_text("a: [1,\n")
+    with pytest.raises(UserError, match="YAML"):
+        resolve(file=tmp_path / "bad.yaml")
+    (tmp_path / "list.yaml").write_text("- 1\n")
+    with pytest.raises(UserError, match="mapping"):
+        resolve(file=tmp_path / "list.yaml")
+
+
+def test_shipped_demo_profile_file_matches_the_built_in_profile():
+    from llavida_core.config import export_profile
+
+    assert (CONFIGS / "demo.yaml").read_text() == export_profile("demo")
+    shipped = yaml.safe_load((CONFIGS / "demo.yaml").read_text())
+    assert resolve(overrides={"backbone": "qwen25vl", "preset": "tiny"}) == \
+        resolve(file=CONFIGS / "demo.yaml", overrides={"backbone": "qwen25vl", "preset": "tiny"})
+    assert shipped["profile"] == "demo"
+
+
+@pytest.mark.parametrize("name, kind", [("ddp.yaml", "MULTI_GPU"), ("fsdp.yaml", "FSDP"),
+                                        ("deepspeed_zero3.yaml", "DEEPSPEED")])
+def test_accelerate_example_configs_parse(name, kind):
+    """accelerate's own loader rejects unknown keys, so this checks the files against accelerate 1.16."""
+    from accelerate.commands.config.config_args import ClusterConfig
+
+    path = CONFIGS / "accelerate" / name
+    assert "NOT exercised on GPUs" in path.read_text()
+    cfg = ClusterConfig.from_yaml_file(str(path))
+    assert str(cfg.distributed_type).endswith(kind) and cfg.num_processes == 4
+    if kind == "FSDP":
+        assert cfg.fsdp_config["fsdp_state_dict_type"] == "FULL_STATE_DICT"
+    if kind == "DEEPSPEED":
+        assert cfg.deepspeed_config["zero_stage"] == 3

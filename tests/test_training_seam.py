@@ -1,0 +1,134 @@
+"""The Trainer subclasses of the seam module, on a tiny text-only causal LM (no backbone needed)."""
+
+import copy
+
+import pytest
+import torch
+
+from llavida_core.backbone import ModuleKeys
+from llavida_core.config import SFTConfig, TPOConfig
+from llavida_core.training.loss import dpo_loss, sequence_logps, span_weights, weighted_loss
+from llavida_core.training.trl_seam import (
+    PairwiseDPOTrainer,
+    WeightedSFTTrainer,
+    grad_accum_steps,
+    make_trainer,
+    parameter_groups,
+    training_arguments,
+)
+
+KEYS = ModuleKeys(vision=("model.layers.0.mlp",), projector=("model.norm",), language=("model.", "lm_head"))
+
+
+def tiny_lm(seed=0):
+    from transformers import Qwen2Config, Qwen2ForCausalLM
+
+    cfg = Qwen2Config(vocab_size=40, hidden_size=16, intermediate_size=32, num_hidden_layers=1,
+                      num_attention_heads=2, num_key_value_heads=1, max_position_embeddings=64)
+    torch.manual_seed(seed)
+    return Qwen2ForCausalLM(cfg)
+
+
+def batch(seed, b=1, t=10):
+    g = torch.Generator().manual_seed(seed)
+    ids = torch.randint(1, 40, (b, t), generator=g)
+    spans = torch.randint(1, 5, (b, t), generator=g)
+    cut = int(torch.randint(2, 6, (1,), generator=g))
+    spans[:, :cut] = 0
+    labels = ids.clone()
+    labels[spans == 0] = -100
+    return {"input_ids": ids, "attention_mask": torch.ones_like(ids), "labels": labels, "span_ids": spans,
+            "loss_weights": span_weights(spans, labels, 1.2)}
+
+
+def _trainer(tmp_path, model, cls=WeightedSFTTrainer, **cfg):
+    conf = SFTConfig(**{"per_device_batch": 1, "global_batch": 2, "max_steps": 1, "lr_llm": 1e-3, **cfg})
+    args = training_arguments(conf, tmp_path / "out", seed=0, disable_tqdm=True)
+    trainer = cls(model=model, args=args)
+    trainer.module_keys = KEYS
+    trainer.lr_parts = {"lr_llm": 1e-3, "lr_vision": 1e-4, "lr_projector": None}
+    return trainer
+
+
+def test_accumulated_gradient_equals_one_big_batch(tmp_path):
+    """Two micro-batches through the real Trainer.training_step == the gradient of the big-batch loss."""
+    model = tiny_lm()
+    ref = copy.deepcopy(model)
+    trainer = _trainer(tmp_path, model)
+    assert trainer.args.gradient_accumulation_steps == 2
+    micro = [batch(1), batch(2)]
+    samples, total = trainer.get_batch_samples(iter(micro), 2, torch.device("cpu"))
+    assert float(total) == pytest.approx(sum(float(m["loss_weights"][:, 1:].sum()) for m in micro))
+    model.zero_grad()
+    for m in samples:
+        trainer.training_step(model, dict(m), total)
+    big = {k: torch.cat([m[k] for m in micro]) for k in micro[0]}
+    out = ref(input_ids=big["input_ids"], attention_mask=big["attention_mask"])
+    weighted_loss(out.logits, big["labels"], big["loss_weights"]).backward()
+    for (name, p), (_, q) in zip(model.named_parameters(), ref.named_parameters()):
+        assert torch.allclose(p.grad, q.grad, atol=1e-6, rtol=1e-4), name
+
+
+def test_training_arguments_cpu_defaults(tmp_path):
+    args = training_arguments(SFTConfig(), tmp_path, seed=3)
+    assert args.bf16 is False and args.activation_checkpointing is False
+    assert args.use_cpu == (not torch.cuda.is_available())
+    assert args.gradient_accumulation_steps == 4  # paper: 1 per device x 4 GPUs, here 1 process
+    with pytest.raises(Exception, match="multiple"):
+        grad_accum_steps(4, 3, 1)
+    assert grad_accum_steps(4, 1, 4) == 1
+
+
+def test_parameter_groups_use_per_part_learning_rates():
+    model = tiny_lm()
+    model.model.embed_tokens.weight.requires_grad_(False)
+    groups = {g["name"]: g for g in parameter_groups(model, KEYS, lr_llm=1e-3, lr_vision=1e-5, lr_projector=2e-4)}
+    assert groups["vision"]["lr"] == 1e-5 and groups["projector"]["lr"] == 2e-4 and groups["language"]["lr"] == 1e-3
+    ids = {id(p) for g in groups.values() for p in g["params"]}
+    assert id(model.model.embed_tokens.weight) not in ids  # frozen parameters are left out
+    assert id(model.lm_head.weight) in {id(p) for p in groups["language"]["params"]}
+
+
+def test_dpo_trainer_loss_is_the_paper_loss(tmp_path):
+    model = tiny_lm()
+    trainer = _trainer(tmp_path, model, cls=PairwiseDPOTrainer)
+    trainer.beta, trainer._pair_stats = 0.1, []
+    chosen, rejected = batch(5, b=2), batch(6, b=2)
+    inputs = {k: torch.cat([chosen[k], rejected[k]]) for k in ("input_ids", "attention_mask", "labels")}
+    inputs["ref_logps"] = torch.tensor([[-30.0, -31.0], [-28.0, -27.5]])
+    model.eval()
+    got = trainer.compute_loss(model, dict(inputs))
+    logps = sequence_logps(model(input_ids=inputs["input_ids"]).logits, inputs["labels"])
+    want = dpo_loss(logps[:2], logps[2:], inputs["ref_logps"][:, 0], inputs["ref_logps"][:, 1], 0.1).mean()
+    assert float(got.detach()) == pytest.approx(float(want.detach()), rel=1e-5)
+
+
+def test_make_trainer_trains_and_saves_checkpoints(tmp_path):
+    model = tiny_lm()
+    conf = TPOConfig(per_device_batch=1, global_batch=1, max_steps=2, save_steps=1, save_total_limit=5,
+                     lr_llm=1e-2)
+    data = [batch(i) for i in range(4)]
+
+    def collate(items):
+        return {k: torch.cat([it[k] for it in items]) for k in items[0]}
+
+    trainer = make_trainer("sft", model=model, args=training_arguments(conf, tmp_path, seed=0, disable_tqdm=True),
+                           dataset=data, collator=collate, module_keys=KEYS,
+                           lr_parts={"lr_llm": 1e-2, "lr_vision": 1e-2, "lr_projector": None})
+    before = copy.deepcopy(model.state_dict())
+    trainer.train()
+    assert sorted(p.name for p in tmp_path.glob("checkpoint-*")) == ["checkpoint-1", "checkpoint-2"]
+    changed = [k for k, v in model.state_dict().items() if not torch.equal(v, before[k])]
+    assert changed
+
+
+def test_module_part_prefers_the_longest_prefix():
+    from llavida_core.training.trl_seam import module_part
+
+    keys = ModuleKeys(vision=("model.visual.",), projector=("model.visual.merger.",),
+                      language=("model.language_model.", "lm_head."))
+    assert module_part(keys, "model.visual.blocks.0.attn.qkv.weight") == "vision"
+    assert module_part(keys, "model.visual.merger.mlp.0.weight") == "projector"
+    assert module_part(keys, "base_model.model.model.language_model.layers.0.q_proj.lora_A.default.weight") \
+        == "language"
+    assert module_part(keys, "lm_head.weight") == "language"
