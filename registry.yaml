@@ -10,6 +10,7 @@ plugins:
   llava_next:
     module: llavida_plugins.llava_next
     provides:
+      - {kind: template, name: llava_next}
       - kind: backbone
         name: llava_next
         defaults:
@@ -22,6 +23,7 @@ plugins:
   qwen25vl:
     module: llavida_plugins.qwen25vl
     provides:
+      - {kind: template, name: qwen25vl}
       - kind: backbone
         name: qwen25vl
         defaults:
@@ -34,6 +36,7 @@ plugins:
   internvl:
     module: llavida_plugins.internvl
     provides:
+      - {kind: template, name: internvl}
       - kind: backbone
         name: internvl
         defaults:
@@ -47,3 +50,7 @@ plugins:
     module: llavida_plugins.perception_gt
     provides:
       - {kind: perception, name: gt}
+  perception_bevformer:
+    module: llavida_plugins.perception_bevformer
+    provides:
+      - {kind: perception, name: bevformer}

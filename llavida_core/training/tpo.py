@@ -47,7 +47,10 @@ def pick_prompts(samples: list[Sample], max_prompts: int | None, seed: int) -> l
 
 
 def run_pairs(ctx) -> None:
-    from llavida_core.training.sampling import encode_prompts, sample_answers
+    # Shared-prefix sampling: each prompt is prefilled once and its cache expanded K ways (the same samples as
+    # generate(num_return_sequences=K) in float64; tests/test_inference_sampling.py).
+    from llavida_core.inference.sampling import sample_answers
+    from llavida_core.training.sampling import encode_prompts
 
     cfg, rt = ctx.config, ctx.state["runtime"]
     ref = rt.load_stage_model("sft")

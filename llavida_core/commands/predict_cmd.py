@@ -1,0 +1,110 @@
+"""``llavida predict``: greedy answers of a model on a dataset split (JSONL that ``llavida evaluate`` reads)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from llavida_core.errors import UserError
+
+DTYPES = ("float32", "float64", "bfloat16", "float16")
+
+
+def resolve_device(device: str):
+    import torch
+
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device not in ("cpu", "cuda") and not device.startswith("cuda:"):
+        raise UserError(f"--device must be auto, cpu or cuda[:N], not {device!r}")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"--device {device}: no CUDA device is available")
+    return torch.device(device)
+
+
+def load_backbone(registry, backbone: str | None, preset: str | None, model: str | None, *, seed: int = 0,
+                  dtype: str = "float32", device: str = "auto"):
+    """``(loaded, model_dir or None)`` from ``--preset`` (built in code) or ``--model`` (a directory or hub id)."""
+    import torch
+
+    if not backbone:
+        raise UserError("--backbone is required (see `llavida plugins list`)")
+    if (preset is None) == (model is None):
+        raise UserError("give exactly one of --preset or --model")
+    if dtype not in DTYPES:
+        raise UserError(f"--dtype must be one of {', '.join(DTYPES)}, not {dtype!r}")
+    spec = registry.backbone(backbone)
+    dev = resolve_device(device)
+    if preset is not None:
+        loaded, model_dir = spec.preset(preset, seed=seed), None
+    else:
+        loaded, model_dir = spec.load(model, {"dtype": dtype}), (Path(model) if Path(model).is_dir() else None)
+    loaded.model.to(device=dev, dtype=getattr(torch, dtype))
+    loaded.model.eval()
+    return loaded, model_dir
+
+
+def predict_command(
+    ctx: typer.Context,
+    backbone: Annotated[str | None, typer.Option("--backbone", help="Backbone plugin name.")] = None,
+    preset: Annotated[str | None, typer.Option("--preset", help="An untrained preset built in code: test | tiny.")] = None,
+    model: Annotated[str | None, typer.Option("--model", help="A trained model directory (or hub id).")] = None,
+    dataset: Annotated[Path | None, typer.Option("--dataset", help="A NuScenes-TP dataset directory.")] = None,
+    split: Annotated[str, typer.Option("--split", help="train | val.")] = "val",
+    tokens: Annotated[list[str] | None, typer.Option("--tokens", help="Only these sample tokens (comma-separated, "
+                                              "repeatable, or @FILE with one per line).")] = None,
+    mode: Annotated[str, typer.Option("--mode", help="full (reasoning first) | direct (the assistant turn starts "
+                                      "with '### Correct action:') | compact (starts with '### traj-cm:').")] = "full",
+    kv_cache: Annotated[bool, typer.Option("--kv-cache/--no-kv-cache", help="Reuse the KV cache of the constant "
+                                           "prompt prefix (text before the first image).")] = True,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="Samples per forward; >1 divides batch times "
+                                            "evenly among its samples.")] = 1,
+    max_new_tokens: Annotated[int | None, typer.Option("--max-new-tokens", help="Default: 2048 full, 256 direct, "
+                                                "128 compact.")] = None,
+    output: Annotated[Path | None, typer.Option("--output", help="answers.jsonl to write.")] = None,
+    device: Annotated[str, typer.Option("--device", help="auto | cpu | cuda[:N].")] = "auto",
+    dtype: Annotated[str, typer.Option("--dtype", help="float32 | bfloat16 | float16 | float64.")] = "float32",
+    seed: Annotated[int, typer.Option("--seed", help="Weight-init seed of a --preset model.")] = 0,
+    timings: Annotated[bool, typer.Option("--timings/--no-timings", help="Write prefill/roll-out times "
+                                          "(--no-timings writes null: byte-identical reruns).")] = True,
+):
+    """Greedy answers on a dataset split -> JSONL {token, text, trajectory, meta_actions, prefill_ms,
+    rollout_ms, output_tokens}, which `llavida evaluate --predictions` reads."""
+    from llavida_core.cli import get_registry
+    from llavida_core.data.dataset import load_dataset
+    from llavida_core.inference.predict import (
+        PredictOptions,
+        check_model_options,
+        parse_tokens,
+        predict,
+        select_samples,
+    )
+    from llavida_core.io import write_jsonl
+
+    if dataset is None:
+        raise UserError("--dataset is required")
+    if output is None:
+        raise UserError("--output is required")
+    options = PredictOptions(mode=mode, kv_cache=kv_cache, batch_size=batch_size, max_new_tokens=max_new_tokens,
+                             timings=timings)
+    options.check()
+    if not (dataset / "metadata.json").is_file():
+        raise UserError(f"dataset not found: {dataset / 'metadata.json'}")
+    ds = load_dataset(dataset)
+    samples = select_samples(ds, split, parse_tokens(tokens))
+    if model is not None and Path(model).is_dir():
+        check_model_options(model, ds)  # before the (slow) model load
+    loaded, _ = load_backbone(get_registry(ctx), backbone, preset, model, seed=seed, dtype=dtype, device=device)
+    rows = predict(loaded, samples, options)
+    write_jsonl(output, rows)
+    parsed = sum(r["trajectory"] is not None for r in rows)
+    print(json.dumps({"output": str(output), "samples": len(rows), "parsed": parsed, "mode": mode,
+                      "kv_cache": kv_cache}), file=sys.stderr)
+
+
+def register(app: typer.Typer) -> None:
+    app.command("predict")(predict_command)

@@ -1,0 +1,129 @@
+"""``llavida predict``: a model's answers on a dataset split, one JSON row per sample, with timings.
+
+Rows: ``{"token", "text", "trajectory", "meta_actions", "prefill_ms", "rollout_ms", "output_tokens"}``;
+``trajectory`` / ``meta_actions`` are null when the answer does not parse. ``llavida evaluate`` reads the
+file as it is (its ``text`` field goes through the one parser). Greedy decoding.
+
+Timings (``time.perf_counter``, CUDA synchronised): ``prefill_ms`` from the encoded prompt to the first
+token (prefix-cache copy, vision tower, prompt forward, first token), ``rollout_ms`` the rest. Image
+loading and the processor are not timed. With ``batch_size > 1`` a batch is timed as a whole and its times
+are divided evenly among its samples.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from llavida_core.answer import COMPACT_HEADER, DIRECT_TRIGGER, parse_answer
+from llavida_core.errors import UserError
+
+MODES = ("full", "direct", "compact")
+# The assistant turn starts with this text in each mode (prefilled, and part of the written answer).
+MODE_PREFIX = {"full": "", "direct": DIRECT_TRIGGER, "compact": COMPACT_HEADER}
+DEFAULT_MAX_NEW_TOKENS = {"full": 2048, "direct": 256, "compact": 128}
+
+
+@dataclass
+class PredictOptions:
+    mode: str = "full"
+    kv_cache: bool = True
+    batch_size: int = 1
+    max_new_tokens: int | None = None
+    timings: bool = True
+
+    def check(self) -> None:
+        if self.mode not in MODES:
+            raise UserError(f"--mode must be one of {', '.join(MODES)}, not {self.mode!r}")
+        if self.batch_size < 1:
+            raise UserError(f"--batch-size must be >= 1, got {self.batch_size}")
+        if self.max_new_tokens is not None and self.max_new_tokens < 1:
+            raise UserError(f"--max-new-tokens must be >= 1, got {self.max_new_tokens}")
+
+    @property
+    def new_tokens(self) -> int:
+        return self.max_new_tokens or DEFAULT_MAX_NEW_TOKENS[self.mode]
+
+
+def parse_tokens(values: list[str] | None) -> list[str] | None:
+    """``--tokens a,b --tokens c`` -> ``[a, b, c]``; a value ``@FILE`` reads one token per line."""
+    if not values:
+        return None
+    out: list[str] = []
+    for v in values:
+        if v.startswith("@"):
+            path = Path(v[1:])
+            if not path.is_file():
+                raise UserError(f"--tokens file not found: {path}")
+            out.extend(line.strip() for line in path.read_text(encoding="utf-8").splitlines() if line.strip())
+        else:
+            out.extend(t.strip() for t in v.split(",") if t.strip())
+    return out
+
+
+def select_samples(dataset, split: str, tokens: list[str] | None) -> list:
+    """The split's samples in record order, or the named ones in the order given (unknown token: error)."""
+    from llavida_core.training.data import load_samples
+
+    samples = load_samples(dataset, split)
+    if tokens is None:
+        return samples
+    by_token = {s.token: s for s in samples}
+    missing = [t for t in tokens if t not in by_token]
+    if missing:
+        raise UserError(f"--tokens: {len(missing)} token(s) not in split {split!r} of {dataset.root}: "
+                        f"{', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}")
+    return [by_token[t] for t in dict.fromkeys(tokens)]
+
+
+def check_model_options(model_dir, dataset) -> None:
+    """Exit 2 when the model was trained with other prompt options (layout, views, ...) than the data."""
+    from llavida_core.training.checkpoints import check_options
+
+    check_options(model_dir, dict(dataset.metadata.get("options", {})))
+
+
+def encode_prompt(loaded, sample, mode: str):
+    from llavida_core.training.data import encode_sample
+    from llavida_core.training.sampling import with_prefix
+
+    enc = encode_sample(loaded, sample, with_answer=False)
+    prefix = MODE_PREFIX[mode]
+    return with_prefix(enc, loaded.tokenizer, prefix) if prefix else enc
+
+
+def _row(token: str, text: str, prefill_ms: float | None, rollout_ms: float | None, n_tokens: int) -> dict:
+    parsed = parse_answer(text)
+    return {
+        "token": token,
+        "text": text,
+        "trajectory": None if parsed.trajectory is None else [[round(float(x), 4), round(float(y), 4)]
+                                                              for x, y in parsed.trajectory],
+        "meta_actions": None if parsed.meta_actions is None else [list(a) for a in parsed.meta_actions],
+        "prefill_ms": None if prefill_ms is None else round(prefill_ms, 3),
+        "rollout_ms": None if rollout_ms is None else round(rollout_ms, 3),
+        "output_tokens": int(n_tokens),
+    }
+
+
+def predict(loaded, samples: list, options: PredictOptions, *, progress: bool = True) -> list[dict]:
+    """Greedy answers of ``loaded`` for ``samples`` as output rows (see the module docstring)."""
+    from tqdm.auto import tqdm
+
+    from llavida_core.inference.engine import PrefixCache, decode_texts, generate
+
+    options.check()
+    cache = PrefixCache(loaded) if options.kv_cache else None
+    prefix = MODE_PREFIX[options.mode]
+    rows: list[dict] = []
+    starts = range(0, len(samples), options.batch_size)
+    for start in tqdm(starts, desc="predicting", unit="batch", disable=None if progress else True):
+        chunk = samples[start:start + options.batch_size]
+        items = [encode_prompt(loaded, s, options.mode) for s in chunk]
+        gen = generate(loaded, items, max_new_tokens=options.new_tokens, prefix_cache=cache)
+        texts = decode_texts(loaded, gen.tokens)
+        n = len(chunk)
+        for s, text, length in zip(chunk, texts, gen.lengths):
+            rows.append(_row(s.token, prefix + text, gen.prefill_ms / n if options.timings else None,
+                             gen.rollout_ms / n if options.timings else None, length))
+    return rows

@@ -1,0 +1,67 @@
+"""Shared-prefix sampling for TPO: prefill each prompt once, expand its KV cache K ways.
+
+``generate(num_return_sequences=K)`` repeats every prompt K times before the prefill, so the vision tower
+and the whole prompt run K times. :func:`sample_answers` here is a drop-in for
+:func:`llavida_core.training.sampling.sample_answers` (same signature, seeding and output) that runs the
+prompt once and copies its cache to K rows; the K continuations then decode together exactly as in
+``generate`` (one ``multinomial`` call over all rows per step), so in float64 with the same seed it returns
+the same samples. In float32 the prefill's rounding differs by ~1e-7 from ``generate``'s, which can flip a
+rare near-tie token: the same distribution, not bit-identical samples.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from llavida_core.inference.engine import PrefixCache, decode_texts, generate
+
+
+def _tqdm(iterable, **kwargs):
+    from tqdm.auto import tqdm
+
+    return tqdm(iterable, disable=None, **kwargs)
+
+
+def _batches(n: int, size: int) -> Iterable[tuple[int, range]]:
+    for b, start in enumerate(range(0, n, size)):
+        yield b, range(start, min(n, start + size))
+
+
+def _prefix_cache(loaded, prefix_cache):
+    if prefix_cache is True:
+        return PrefixCache(loaded)
+    return prefix_cache or None
+
+
+def sample_answers(loaded, encoded_prompts: list, k: int, temperature: float, max_new_tokens: int, seed: int,
+                   *, batch_size: int = 1, top_p: float = 1.0, prefix: str = "", desc: str = "sampling",
+                   prefix_cache: PrefixCache | bool = True) -> list[list[str]]:
+    """``k`` sampled answers per encoded prompt (a list of ``k`` strings each, ``prefix`` included).
+
+    Seeding as the naive sampler: ``torch.manual_seed(seed * 1_000_003 + batch index)`` per batch of
+    ``batch_size`` prompts. ``prefix_cache``: also reuse the constant text prefix across prompts (a
+    :class:`PrefixCache`, ``True`` for a fresh one, ``False`` for none).
+    """
+    import torch
+
+    cache = _prefix_cache(loaded, prefix_cache)
+    out: list[list[str]] = []
+    for b, idx in _tqdm(list(_batches(len(encoded_prompts), batch_size)), desc=desc, unit="batch"):
+        torch.manual_seed(seed * 1_000_003 + b)
+        gen = generate(loaded, [encoded_prompts[i] for i in idx], max_new_tokens=max_new_tokens, do_sample=True,
+                       temperature=temperature, top_p=top_p, expand=k, prefix_cache=cache)
+        texts = decode_texts(loaded, gen.tokens)
+        for j in range(len(idx)):
+            out.append([prefix + t for t in texts[j * k:(j + 1) * k]])
+    return out
+
+
+def greedy_answers(loaded, encoded_prompts: list, max_new_tokens: int, *, batch_size: int = 8, prefix: str = "",
+                   desc: str = "predicting", prefix_cache: PrefixCache | bool = True) -> list[str]:
+    """One greedy answer per encoded prompt (``prefix`` included); a drop-in for the training module's."""
+    cache = _prefix_cache(loaded, prefix_cache)
+    out: list[str] = []
+    for _, idx in _tqdm(list(_batches(len(encoded_prompts), batch_size)), desc=desc, unit="batch"):
+        gen = generate(loaded, [encoded_prompts[i] for i in idx], max_new_tokens=max_new_tokens, prefix_cache=cache)
+        out.extend(prefix + t for t in decode_texts(loaded, gen.tokens))
+    return out
