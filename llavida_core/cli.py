@@ -19,7 +19,13 @@ COMMAND_MODULES = (
     "llavida_core.commands.backbones_cmd",
     "llavida_core.commands.data_cmd",
     "llavida_core.commands.evaluate_cmd",
+    "llavida_core.commands.bench_cmd",
     "llavida_core.commands.train_cmd",
+    "llavida_core.commands.experiments_cmd",
+    "llavida_core.commands.perception_cmd",
+    "llavida_core.commands.synth_cmd",
+    "llavida_core.commands.predict_cmd",
+    "llavida_core.commands.bench_inference_cmd",
 )
 
 

@@ -28,7 +28,7 @@ from llavida_core.io import write_json, write_text
 STAGE_DIRS = {"build": "dataset", "sft": "sft", "pairs": "pairs", "tpo": "tpo", "eval": "eval"}
 # Config sections each stage's output depends on (recorded in its marker).
 STAGE_INPUTS = {
-    "build": ("data", "seed"),
+    "build": ("data", "seed", "eval.perception", "eval.perception_options", "eval.split"),
     "sft": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft"),
     "pairs": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft", "tpo"),
     "tpo": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft", "tpo"),
@@ -68,7 +68,12 @@ def parse_stages(text: str | None) -> list[str]:
 
 def config_digest(config: RunConfig, stage: str) -> str:
     data = config.to_dict()
-    part = {k: data.get(k) for k in STAGE_INPUTS[stage]}
+    part = {}
+    for key in STAGE_INPUTS[stage]:  # "a.b" picks one field of a section
+        value = data
+        for name in key.split("."):
+            value = value.get(name) if isinstance(value, dict) else None
+        part[key] = value
     return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
 
 

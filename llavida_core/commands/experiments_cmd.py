@@ -1,0 +1,80 @@
+"""``llavida compare`` (backbones, paper Table 4) and ``llavida ablate`` (dataset ablations, Table 2)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("compare")
+    def compare(
+        ctx: typer.Context,
+        output: Path = typer.Option(..., "--output", help="Experiment directory: runs/<backbone>/, data/, "  # noqa: B008
+                                    "comparison.json/.md/.png."),
+        backbones: str = typer.Option(None, "--backbones", help="Comma-separated backbone names "
+                                      "(default: llava_next,qwen25vl,internvl, or the names of --models)."),
+        preset: str = typer.Option(None, "--preset", help="Preset models built in code: test | tiny "
+                                   "(tiny selects the demo recipe profile)."),
+        models: list[str] = typer.Option(None, "--models", help="Real checkpoints, NAME=PATH (comma-separated "  # noqa: B008
+                                         "or repeated); the paper's recipe values."),
+        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,eval."),
+        config: Path = typer.Option(None, "--config", help="A run config YAML merged over the profile, "  # noqa: B008
+                                    "for every run."),
+        dataroot: str = typer.Option(None, "--dataroot", help="nuScenes root; without it the built-in "
+                                     "synthetic data is generated (once, shared)."),
+        version: str = typer.Option(None, "--version", help="nuScenes version, e.g. v1.0-mini."),
+        seed: int = typer.Option(None, "--seed", help="Seed of data synthesis, model init, sampling."),
+        profile: str = typer.Option(None, "--profile", help="Recipe profile: paper | demo | test."),
+        latency_samples: int = typer.Option(8, "--latency-samples", min=0,
+                                            help="Val samples timed one at a time for latency_ms (0: skip)."),
+    ):
+        """Run the same data and recipe on each backbone; write a Table 4 style comparison."""
+        from llavida_core.cli import get_registry
+        from llavida_core.experiments import compare as run_compare
+        from llavida_core.experiments import compare_specs, data_override, parse_models
+        from llavida_core.training.pipeline import parse_stages
+
+        names = parse_stages(stages)
+        registry = get_registry(ctx)
+        specs = compare_specs(registry, backbones=backbones, preset=preset, models=parse_models(models),
+                              seed=seed, data=data_override(dataroot, version), config_file=config,
+                              profile=profile)
+        run_compare(output, specs, registry, names, latency_samples=latency_samples)
+        print(f"comparison: {output / 'comparison.md'}")
+
+    @app.command("ablate")
+    def ablate(
+        ctx: typer.Context,
+        output: Path = typer.Option(..., "--output", help="Experiment directory: runs/<ablation>/, data/, "  # noqa: B008
+                                    "ablation.json/.md/.png."),
+        backbone: str = typer.Option(None, "--backbone", help="Backbone plugin name."),
+        preset: str = typer.Option(None, "--preset", help="Preset model built in code: test | tiny."),
+        model: str = typer.Option(None, "--model", help="A real checkpoint (directory or hub id)."),
+        ablations: str = typer.Option(None, "--ablations", help="Comma-separated subset of full,no_ego,"
+                                      "no_objects,no_motion,no_reasoning,no_meta_action (default: all)."),
+        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,eval."),
+        config: Path = typer.Option(None, "--config", help="A run config YAML merged over the profile, "  # noqa: B008
+                                    "for every run."),
+        dataroot: str = typer.Option(None, "--dataroot", help="nuScenes root; without it the built-in "
+                                     "synthetic data is generated (once, shared)."),
+        version: str = typer.Option(None, "--version", help="nuScenes version, e.g. v1.0-mini."),
+        seed: int = typer.Option(None, "--seed", help="Seed of data synthesis, model init, sampling."),
+        profile: str = typer.Option(None, "--profile", help="Recipe profile: paper | demo | test."),
+        latency_samples: int = typer.Option(8, "--latency-samples", min=0,
+                                            help="Val samples timed one at a time for latency_ms (0: skip)."),
+    ):
+        """Re-train without each NuScenes-TP component (ego, objects, motion, reasoning, meta-action)."""
+        from llavida_core.cli import get_registry
+        from llavida_core.experiments import ablate as run_ablate
+        from llavida_core.experiments import ablate_specs, data_override, parse_ablations
+        from llavida_core.training.pipeline import parse_stages
+
+        names = parse_stages(stages)
+        registry = get_registry(ctx)
+        specs, full = ablate_specs(registry, backbone=backbone, ablations=parse_ablations(ablations),
+                                   preset=preset, model=model, seed=seed, data=data_override(dataroot, version),
+                                   config_file=config, profile=profile)
+        run_ablate(output, specs, full, registry, names, latency_samples=latency_samples)
+        print(f"ablation: {output / 'ablation.md'}")
