@@ -6,8 +6,9 @@
 # The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
 profile: demo
 data:
+  version: v1.0-trainval
   synthetic:
-    scenes: 10
+    scenes: 40
     density: 6
     image_size:
     - 112
@@ -25,10 +26,10 @@ sft:
   lr_scheduler: cosine
   warmup_ratio: 0.03
   epochs: 50
-  max_steps: 500
+  max_steps: 800
   per_device_batch: 2
   global_batch: 2
-  save_steps: 250
+  save_steps: 400
   save_total_limit: 2
   logging_steps: 25
   select: val_l2
@@ -50,3 +51,4 @@ eval:
   max_new_tokens: 80
   batch_size: 16
   direct_prefill: false
+  max_samples: 120

@@ -154,14 +154,16 @@ PROFILES: dict[str, dict] = {
     # view, schema_first, direct answers, an lr that lets a random-initialised model learn, small K and tau.
     "demo": {
         "data": {
-            "synthetic": {"scenes": 10, "density": 6, "image_size": [112, 63]},
+            # v1.0-trainval: the mini split has only 10 scene names; 10 scenes (272 train samples) overfit.
+            "version": "v1.0-trainval",
+            "synthetic": {"scenes": 40, "density": 6, "image_size": [112, 63]},
             "options": {"layout": "schema_first", "views": "front", "direct_ratio": 1.0, "max_objects": 3,
                         "answer_format": "compact"},
         },
         "sft": {
             "lr_llm": 2e-3, "lr_vision": 2e-3, "lr_projector": 2e-3, "lr_scheduler": "cosine",
-            "warmup_ratio": 0.03, "epochs": 50, "max_steps": 500, "per_device_batch": 2, "global_batch": 2,
-            "save_steps": 250, "save_total_limit": 2, "logging_steps": 25, "select": "val_l2",
+            "warmup_ratio": 0.03, "epochs": 50, "max_steps": 800, "per_device_batch": 2, "global_batch": 2,
+            "save_steps": 400, "save_total_limit": 2, "logging_steps": 25, "select": "val_l2",
             "select_max_samples": 32,
         },
         "tpo": {
@@ -169,7 +171,7 @@ PROFILES: dict[str, dict] = {
             "k": 4, "temperature": 1.0, "max_new_tokens": 80, "sample_batch": 8, "max_prompts": 48,
             "save_steps": 50, "logging_steps": 5,
         },
-        "eval": {"max_new_tokens": 80, "batch_size": 16, "direct_prefill": False},
+        "eval": {"max_new_tokens": 80, "batch_size": 16, "direct_prefill": False, "max_samples": 120},
     },
     # The test suite's end-to-end run (< 2 minutes): two scenes, a handful of steps.
     "test": {
