@@ -78,8 +78,7 @@ def format_answer(trajectory, meta_actions, *, prediction: str | None = None, re
 
 
 # ---------------------------------------------------------------- spans
-_REASON_RE = re.compile(r"<prediction>.*?</prediction>|<think>.*?</think>", re.S)
-_LIST_RE = re.compile(r"\[.*?\]\]|\[[^\]]*\]", re.S)
+_REASON_RE = re.compile(r"<prediction>.*?</prediction>|<think>.*?</think>", re.DOTALL)
 
 
 def answer_spans(text: str) -> list[tuple[int, int, int]]:
@@ -88,8 +87,8 @@ def answer_spans(text: str) -> list[tuple[int, int, int]]:
     Characters outside every span are SPAN_OTHER (headers, separators, end-of-turn text).
     """
     spans: list[tuple[int, int, int]] = [(m.start(), m.end(), SPAN_REASONING) for m in _REASON_RE.finditer(text)]
-    for header, span_id, pattern in ((ACTION_HEADER, SPAN_META, re.compile(r"\s*(\[\s*\[.*?\]\s*\])", re.S)),
-                                     (TRAJECTORY_HEADER, SPAN_TRAJECTORY, re.compile(r"\s*(\[[^\]]*\])", re.S))):
+    for header, span_id, pattern in ((ACTION_HEADER, SPAN_META, re.compile(r"\s*(\[\s*\[.*?\]\s*\])", re.DOTALL)),
+                                     (TRAJECTORY_HEADER, SPAN_TRAJECTORY, re.compile(r"\s*(\[[^\]]*\])", re.DOTALL))):
         at = text.find(header)
         if at < 0:
             continue
@@ -180,7 +179,7 @@ def _parse_actions(text: str) -> list[tuple[str, str]] | None:
     if at < 0:
         return None
     rest = text[at + len("Correct action:"):]
-    m = re.match(r"\s*\[(.*?\]\s*)\]", rest, re.S)
+    m = re.match(r"\s*\[(.*?\]\s*)\]", rest, re.DOTALL)
     if not m:
         return None
     pairs = _ACTION_PAIR_RE.findall(m.group(1))

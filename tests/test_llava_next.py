@@ -9,8 +9,6 @@ import json
 import numpy as np
 import pytest
 import torch
-from llavida_plugins.llava_next import LlavaNextBackbone
-from llavida_plugins.llava_next.template import Llama3Template
 from PIL import Image
 
 from llavida_core.answer import (
@@ -23,6 +21,8 @@ from llavida_core.answer import (
 )
 from llavida_core.backbones.encoding import check_prefix_stable, model_inputs
 from llavida_core.errors import UserError
+from llavida_plugins.llava_next import LlavaNextBackbone
+from llavida_plugins.llava_next.template import Llama3Template
 
 
 @pytest.fixture(scope="module")

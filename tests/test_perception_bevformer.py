@@ -7,12 +7,12 @@ import math
 
 import numpy as np
 import pytest
-from llavida_plugins.perception_bevformer import BEVFormerProvider
-from llavida_plugins.perception_bevformer.tracker import Frame, track_scene
 
 from llavida_core import detections as D
 from llavida_core.errors import UserError
 from llavida_core.perception import select_key_objects
+from llavida_plugins.perception_bevformer import BEVFormerProvider
+from llavida_plugins.perception_bevformer.tracker import Frame, track_scene
 
 # The nuScenes LIDAR_TOP mounting: x right, y forward (a -90 deg yaw from the ego frame), plus a small offset.
 LIDAR_CALIB = {"translation": [0.94, 0.1, 1.84], "rotation": [math.cos(-math.pi / 4), 0.0, 0.0,

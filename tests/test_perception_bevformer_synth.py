@@ -7,12 +7,12 @@ import json
 
 import numpy as np
 import pytest
-from llavida_plugins.perception_bevformer import BEVFormerProvider
-from llavida_plugins.perception_bevformer.noisy import NoiseConfig, make_noisy_detections
 
 from llavida_core.detections import load_submission
 from llavida_core.errors import UserError
 from llavida_core.io import write_json
+from llavida_plugins.perception_bevformer import BEVFormerProvider
+from llavida_plugins.perception_bevformer.noisy import NoiseConfig, make_noisy_detections
 
 CLEAN = NoiseConfig(position_sigma_m=0.0, yaw_sigma_rad=0.0, velocity_sigma_mps=0.0, miss_rate=0.0,
                     confusion_rate=0.0, false_positives_per_sample=0.0, missing_samples=0)
@@ -88,35 +88,39 @@ def test_clean_detections_reproduce_the_gt_objects(world, tmp_path):
 
 
 def test_tracks_keep_identity_under_camera_like_noise(world, tmp_path):
+    """Identity continuity and track purity, pooled over four noise realisations (one realisation alone
+    is a handful of tracks: a single close crossing of three cars decides its purity)."""
     from llavida_core.data.objects import gt_objects
 
-    provider = _provider(tmp_path, make_noisy_detections(world.nusc, config=CAMERA_LIKE, seed=1),
-                         score_threshold=0.0)
-    kept = broken = 0
-    instances_of_track: dict[str, set] = {}
-    for scene in world.scene_splits()["val"] + world.scene_splits()["train"]:
-        sd = world.scene_data(scene, "val")
-        last: dict[str, tuple[int, str]] = {}
-        for i, kf in enumerate(sd.keyframes):
-            gts = gt_objects(sd, i)
-            if not gts:
-                continue
-            gt_xy = np.array([g.position_bev for g in gts])
-            for o in provider.objects(world, kf.token):
-                d = np.linalg.norm(gt_xy - o.position_bev, axis=1)
-                j = int(np.argmin(d))
-                if d[j] > 2.0 or gts[j].cls != o.cls:
-                    continue  # a false positive or a confused class
-                inst = gts[j].track_id
-                instances_of_track.setdefault(o.track_id, set()).add(inst)
-                if inst in last and last[inst][0] >= i - 2:  # seen within max_age
-                    kept += last[inst][1] == o.track_id
-                    broken += last[inst][1] != o.track_id
-                last[inst] = (i, o.track_id)
-    assert kept > 300
+    kept = broken = impure = tracks = 0
+    for seed in (1, 2, 3, 4):
+        provider = _provider(tmp_path / str(seed), make_noisy_detections(world.nusc, config=CAMERA_LIKE, seed=seed),
+                             score_threshold=0.0)
+        instances_of_track: dict[str, set] = {}
+        for scene in world.scene_splits()["val"] + world.scene_splits()["train"]:
+            sd = world.scene_data(scene, "val")
+            last: dict[str, tuple[int, str]] = {}
+            for i, kf in enumerate(sd.keyframes):
+                gts = gt_objects(sd, i)
+                if not gts:
+                    continue
+                gt_xy = np.array([g.position_bev for g in gts])
+                for o in provider.objects(world, kf.token):
+                    d = np.linalg.norm(gt_xy - o.position_bev, axis=1)
+                    j = int(np.argmin(d))
+                    if d[j] > 2.0 or gts[j].cls != o.cls:
+                        continue  # a false positive or a confused class
+                    inst = gts[j].track_id
+                    instances_of_track.setdefault(o.track_id, set()).add(inst)
+                    if inst in last and last[inst][0] >= i - 2:  # seen within max_age
+                        kept += last[inst][1] == o.track_id
+                        broken += last[inst][1] != o.track_id
+                    last[inst] = (i, o.track_id)
+        impure += sum(len(v) > 1 for v in instances_of_track.values())
+        tracks += len(instances_of_track)
+    assert kept > 1200
     assert broken / (kept + broken) < 0.02
-    impure = sum(len(v) > 1 for v in instances_of_track.values())
-    assert impure / len(instances_of_track) < 0.05
+    assert impure / tracks < 0.05
 
 
 def test_perception_check_on_a_dataroot(world, tmp_path, capsys):

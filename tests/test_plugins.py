@@ -2,7 +2,6 @@
 
 import inspect
 import json
-import sys
 import types
 
 import pytest
@@ -92,7 +91,7 @@ def test_tracing_writes_hook_calls(capsys):
 
 def test_plugins_are_not_loaded_at_import_time():
     # The CLI module builds nothing at import: the manager comes from the factory.
-    import llavida_core.cli as cli
+    from llavida_core import cli
 
     assert not any(type(v).__name__ == "PluginManager" for v in vars(cli).values())
 
@@ -112,7 +111,7 @@ def test_cli_plugins_list_json_and_disable():
 def test_main_prints_user_error_as_one_line_and_exits_2(monkeypatch, capsys):
     import typer
 
-    import llavida_core.cli as cli
+    from llavida_core import cli
 
     app = typer.Typer()
 

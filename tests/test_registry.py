@@ -36,7 +36,7 @@ def test_manifest_lists_exactly_what_plugins_register():
 
 def test_backbone_defaults_match_the_plugins():
     reg = load_registry()
-    for plugin, spec in _manifest().items():
+    for spec in _manifest().values():
         for item in spec["provides"]:
             if item["kind"] != "backbone":
                 continue

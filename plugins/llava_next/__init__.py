@@ -4,10 +4,9 @@ Importing this module stays light (no torch / transformers): the model code live
 is imported by the backbone's methods.
 """
 
+from llavida_core.hookspecs import hookimpl
 from llavida_plugins.llava_next.backbone import LlavaNextBackbone
 from llavida_plugins.llava_next.template import Llama3Template
-
-from llavida_core.hookspecs import hookimpl
 
 
 @hookimpl

@@ -16,12 +16,11 @@ from __future__ import annotations
 
 from typing import ClassVar
 
-from llavida_plugins.llava_next.template import BOS, EOT, IMAGE, PAD, SPECIAL_TOKENS, Llama3Template
-
 from llavida_core.backbone import BackboneOptions, ModuleKeys
 from llavida_core.backbones.base import HFBackbone, HFLoadedBackbone
 from llavida_core.backbones.pooling import resolve_tiler
 from llavida_core.errors import UserError
+from llavida_plugins.llava_next.template import BOS, EOT, IMAGE, PAD, SPECIAL_TOKENS, Llama3Template
 
 # Small configs of the real architecture (CLIP ViT + LLaMA, untied LM head as in the 8B checkpoint).
 PRESET_SIZES: dict[str, dict] = {
@@ -108,8 +107,9 @@ class LlavaNextBackbone(HFBackbone):
         return llama3_tokenizer(vocab, merges, chat_template=self.chat_template.jinja)
 
     def build_processor(self, tokenizer, preset: str, options: BackboneOptions):
-        from llavida_plugins.llava_next.pooling import PooledLlavaNextProcessor
         from transformers import LlavaNextImageProcessor
+
+        from llavida_plugins.llava_next.pooling import PooledLlavaNextProcessor
 
         vision = PRESET_SIZES[preset]["vision"]
         size = vision["image_size"]
@@ -149,8 +149,9 @@ class LlavaNextBackbone(HFBackbone):
     # ------------------------------------------------------------ tiler applied to loaded checkpoints
     def prepare_processor(self, processor, options: BackboneOptions):
         """A stock ``LlavaNextProcessor`` (the hub checkpoint) becomes the pooled one; the tiler sets the grid."""
-        from llavida_plugins.llava_next.pooling import PooledLlavaNextProcessor
         from transformers import LlavaNextProcessor
+
+        from llavida_plugins.llava_next.pooling import PooledLlavaNextProcessor
 
         if not isinstance(processor, LlavaNextProcessor):
             raise UserError(f"backbone {self.name}: the checkpoint's processor is a {type(processor).__name__}, "
