@@ -11,7 +11,6 @@ from llavida_core.errors import UserError
 from llavida_core.io import write_json
 from llavida_core.training.pipeline import Context, Pipeline, is_main
 
-
 EVAL_VARIANT = "perception_eval"  # RUN/dataset/<this>: the eval split built with eval.perception
 
 
