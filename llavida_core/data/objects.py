@@ -14,26 +14,12 @@ import numpy as np
 
 from llavida_core.data.ego import FUTURE_STEPS, HISTORY_STEPS
 from llavida_core.data.nuscenes_reader import SceneData
+from llavida_core.detections import CATEGORY_TO_DETECTION_NAME
 from llavida_core.geometry import box_yaw_global_to_bev, points_global_to_bev, vectors_global_to_bev
 from llavida_core.perception import ObjectState
 
-# nuScenes category -> detection class (the devkit's category_to_detection_name table).
-DETECTION_CLASS = {
-    "movable_object.barrier": "barrier",
-    "vehicle.bicycle": "bicycle",
-    "vehicle.bus.bendy": "bus",
-    "vehicle.bus.rigid": "bus",
-    "vehicle.car": "car",
-    "vehicle.construction": "construction_vehicle",
-    "vehicle.motorcycle": "motorcycle",
-    "human.pedestrian.adult": "pedestrian",
-    "human.pedestrian.child": "pedestrian",
-    "human.pedestrian.construction_worker": "pedestrian",
-    "human.pedestrian.police_officer": "pedestrian",
-    "movable_object.trafficcone": "traffic_cone",
-    "vehicle.trailer": "trailer",
-    "vehicle.truck": "truck",
-}
+# nuScenes category -> detection class (one table, shared with the detection reader).
+DETECTION_CLASS = CATEGORY_TO_DETECTION_NAME
 
 
 def short_class(category: str) -> str:
