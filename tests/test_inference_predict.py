@@ -5,18 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
+from data_fixtures import run_cli
 
 _MEMO: dict = {}
-
-
-def run_cli(argv: list[str]) -> int:
-    from llavida_core.cli import main
-
-    try:
-        main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-    return 0
 
 
 @pytest.fixture(scope="module")
