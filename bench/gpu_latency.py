@@ -22,6 +22,12 @@ Usage (from the repository root; llavida importable, installed or not)::
     python bench/gpu_latency.py --backbone qwen25vl --device cpu --tiny --lengths full=8,direct=4,compact=2
 
 ``--tiny`` shrinks every width/depth (real vocabulary and image geometry kept) for a CPU smoke run.
+``--depth-fraction F`` keeps the real widths and cuts the LM's and the vision tower's layer counts to F of
+theirs (e.g. 0.25), so a CPU without a GPU can still measure ratios at real width, where the linear layers
+dominate as they do at full size (each layer costs the same, so a prefill ratio is the full model's)::
+
+    python bench/gpu_latency.py --backbone qwen25vl --device cpu --depth-fraction 0.25 \
+        --modes front_only,kv_cache --lengths direct=2 --repeats 2
 """
 
 from __future__ import annotations
@@ -55,6 +61,13 @@ MODES = {  # name: (layout, views, answer form, prefix cache)
     "compact": ("schema_first", "front", "compact", True),
 }
 IMAGE_HW = (900, 1600)
+RATIOS = {  # name: (mode, mode, field) = first / second
+    "kv_cache_prefill_over_front_only": ("kv_cache", "front_only", "prefill_ms"),
+    "direct_rollout_over_full": ("direct", "full", "rollout_ms"),
+    "front_only_prefill_over_direct": ("front_only", "direct", "prefill_ms"),
+    "compact_rollout_over_kv_cache": ("compact", "kv_cache", "rollout_ms"),
+    "compact_total_over_full": ("compact", "full", "total_ms"),
+}
 
 
 def import_llavida():
@@ -107,6 +120,29 @@ def shrink(config: dict, name: str) -> dict:
         v.update(hidden_size=32, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2)
         if "head_dim" in v:
             v["head_dim"] = 16
+    return c
+
+
+def cut_depth(config: dict, name: str, fraction: float) -> dict:
+    """Real widths, ``fraction`` of the LM's and the vision tower's layers (at least one each)."""
+    c = json.loads(json.dumps(config))
+    t = c["text_config"]
+    n = max(1, round(t["num_hidden_layers"] * fraction))
+    t["num_hidden_layers"] = n
+    if t.get("layer_types"):
+        t["layer_types"] = t["layer_types"][:n]
+    if t.get("max_window_layers"):
+        t["max_window_layers"] = min(t["max_window_layers"], n)
+    v = c["vision_config"]
+    key = "depth" if "depth" in v else "num_hidden_layers"
+    depth = max(1, round(v[key] * fraction))
+    layer = c.get("vision_feature_layer", -1)  # the LM reads this vision layer (LLaVA-NeXT: -2): keep it
+    if isinstance(layer, int) and layer < 0:
+        depth = max(depth, -layer)
+    v[key] = depth
+    if v.get("fullatt_block_indexes"):  # Qwen2.5-VL: same share of full-attention blocks, at the same spots
+        step = v["fullatt_block_indexes"][0] + 1
+        v["fullatt_block_indexes"] = [i for i in range(step - 1, depth, step)] or [depth - 1]
     return c
 
 
@@ -265,6 +301,8 @@ def run_backbone(name: str, args, device, dtype) -> dict:
     config = spec.real_config()
     if args.tiny:
         config = shrink(config, name)
+    elif args.depth_fraction < 1:
+        config = cut_depth(config, name, args.depth_fraction)
     t0 = time.perf_counter()
     model = build_model(spec, config, device, dtype)
     build_s = time.perf_counter() - t0
@@ -278,6 +316,8 @@ def run_backbone(name: str, args, device, dtype) -> dict:
         vision[views] = image_inputs(spec, config, n)
     out = {}
     for mode, (layout, views, answer, cached) in MODES.items():
+        if args.modes and mode not in args.modes:
+            continue
         kwargs, counts, wrappers = vision[views]
         messages = [user_message(record, PromptOptions(layout=layout, views=views))]
         prefix = {"full": "", "direct": DIRECT_TRIGGER, "compact": COMPACT_HEADER}[answer]
@@ -302,13 +342,14 @@ def run_backbone(name: str, args, device, dtype) -> dict:
     if device.type == "cuda":
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
-    r = {m: out[m] for m in out}
-    ratios = {"kv_cache_prefill_over_front_only": round(r["kv_cache"]["prefill_ms"] / r["front_only"]["prefill_ms"], 3),
-              "direct_rollout_over_full": round(r["direct"]["rollout_ms"] / r["full"]["rollout_ms"], 3),
-              "front_only_prefill_over_direct": round(r["front_only"]["prefill_ms"] / r["direct"]["prefill_ms"], 3),
-              "compact_rollout_over_kv_cache": round(r["compact"]["rollout_ms"] / r["kv_cache"]["rollout_ms"], 3),
-              "compact_total_over_full": round(r["compact"]["total_ms"] / r["full"]["total_ms"], 3)}
-    return {"modes": out, "ratios": ratios, "output_lengths": lengths, "vocabulary": vocab,
+    ratios = {}
+    for key, (a, b, field) in RATIOS.items():
+        if a in out and b in out:
+            ratios[key] = round(out[a][field] / out[b][field], 3)
+    layers = {"text_layers": config["text_config"]["num_hidden_layers"],
+              "vision_layers": config["vision_config"].get("depth", config["vision_config"].get("num_hidden_layers"))}
+    return {"modes": out, "ratios": ratios, "output_lengths": lengths, "vocabulary": vocab, **layers,
+            "depth_fraction": 1.0 if args.tiny else args.depth_fraction,
             "text_ids": "real vocabulary (quicktok)" if ids.exact else "made up (~4 chars/token; quicktok missing)",
             "build_s": round(build_s, 1), "peak_memory_gib": None if peak is None else round(peak, 2),
             "tiny": bool(args.tiny)}
@@ -325,6 +366,14 @@ def parse_lengths(text: str | None) -> dict:
     return out
 
 
+def parse_modes(text: str) -> list[str]:
+    modes = [m.strip() for m in text.split(",") if m.strip()]
+    unknown = [m for m in modes if m not in MODES]
+    if unknown or not modes:
+        raise SystemExit(f"--modes expects names from {','.join(MODES)}, got {text!r}")
+    return modes
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--backbone", default="all", help="qwen25vl | internvl | llava_next | all")
@@ -334,6 +383,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--lengths", type=parse_lengths, default={}, help="override output lengths: full=N,...")
     parser.add_argument("--tiny", action="store_true", help="tiny widths/depths (CPU smoke run)")
+    parser.add_argument("--depth-fraction", type=float, default=1.0,
+                        help="real widths, this fraction of the layers (CPU runs at real width)")
+    parser.add_argument("--modes", type=parse_modes, default=None, help=f"subset of {','.join(MODES)}")
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args(argv)
 

@@ -54,11 +54,17 @@ def format_actions(actions) -> str:
 
 
 def format_compact(trajectory, meta_actions) -> str:
-    """``### traj-cm: S M,S M,VL D;-5,483;...``: ~34 LLaMA-3 / ~49 Qwen tokens instead of ~101 / ~116."""
+    """``### traj-cm: SM,SM,VLD;-5,483;...``: ~34 LLaMA-3 / ~49 Qwen tokens instead of ~101 / ~116.
+
+    ``meta_actions`` None (the meta-action ablation) writes the six steps alone: ``### traj-cm: -5,483;...``.
+    """
     cm = np.rint(np.asarray(trajectory, dtype=np.float64).reshape(-1, 2) * 100).astype(np.int64)
     deltas = np.diff(np.vstack([[0, 0], cm]), axis=0)
+    steps = ";".join(f"{dx},{dy}" for dx, dy in deltas)
+    if meta_actions is None:
+        return f"{COMPACT_HEADER} {steps}"
     codes = ",".join(LATERAL_CODES[lat] + LONGITUDINAL_CODES[lon] for lat, lon in meta_actions)
-    return f"{COMPACT_HEADER} {codes};" + ";".join(f"{dx},{dy}" for dx, dy in deltas)
+    return f"{COMPACT_HEADER} {codes};{steps}"
 
 
 def format_answer(trajectory, meta_actions, *, prediction: str | None = None, reasoning: str | None = None,
@@ -97,9 +103,11 @@ def answer_spans(text: str) -> list[tuple[int, int, int]]:
             spans.append((m.start(1), m.end(1), span_id))
     at = text.find(COMPACT_HEADER)
     if at >= 0:
-        m = re.compile(r"\s*([A-Z,]+);([-0-9,;]*)").match(text, at + len(COMPACT_HEADER))
-        if m:
-            spans += [(m.start(1), m.end(1), SPAN_META), (m.start(2), m.end(2), SPAN_TRAJECTORY)]
+        m = re.compile(r"\s*(?:([A-Z,]+);)?([-0-9,;]*)").match(text, at + len(COMPACT_HEADER))
+        if m and m.group(1):
+            spans.append((m.start(1), m.end(1), SPAN_META))
+        if m and m.group(2):
+            spans.append((m.start(2), m.end(2), SPAN_TRAJECTORY))
     return sorted(spans)
 
 
@@ -190,7 +198,8 @@ def _parse_actions(text: str) -> list[tuple[str, str]] | None:
 
 _LAT_FROM_CODE = {v: k for k, v in LATERAL_CODES.items()}
 _LON_FROM_CODE = {v: k for k, v in LONGITUDINAL_CODES.items()}
-_COMPACT_RE = re.compile(r"\s*([A-Z]{1,2}[RBDMA]),([A-Z]{1,2}[RBDMA]),([A-Z]{1,2}[RBDMA]);"
+# three action codes (absent under the meta-action ablation), then six cm steps
+_COMPACT_RE = re.compile(r"\s*(?:([A-Z]{1,2}[RBDMA]),([A-Z]{1,2}[RBDMA]),([A-Z]{1,2}[RBDMA]);)?"
                          r"((?:-?\d{1,6},-?\d{1,6};){5}-?\d{1,6},-?\d{1,6})(?![\d,;])")
 
 
@@ -199,8 +208,8 @@ def _parse_compact(text: str) -> ParsedAnswer:
     m = _COMPACT_RE.match(text, at + len(COMPACT_HEADER))
     if not m:
         return ParsedAnswer(None, None, "compact answer does not hold 3 action codes and 6 waypoints", "compact")
-    actions = []
-    for code in m.groups()[:3]:
+    actions = [] if m.group(1) is not None else None
+    for code in m.groups()[:3] if actions is not None else ():
         lat, lon = _LAT_FROM_CODE.get(code[:-1]), _LON_FROM_CODE.get(code[-1])
         if lat is None or lon is None:
             actions = None

@@ -151,14 +151,16 @@ class RunConfig(_Strict):
 PROFILES: dict[str, dict] = {
     "paper": {},
     # The README's main job on 2 CPU cores (<= 10 min with build and eval): few synthetic scenes, the front
-    # view, schema_first, direct answers, an lr that lets a random-initialised model learn, small K and tau.
+    # view, schema_first, direct compact answers, the ego history as cm steps (the answer's own notation: the
+    # format is learnt on every seed within 800 steps, docs/benchmarks.md "Recipe"), an lr that lets a
+    # random-initialised model learn, small K and tau.
     "demo": {
         "data": {
             # v1.0-trainval: the mini split has only 10 scene names; 10 scenes (272 train samples) overfit.
             "version": "v1.0-trainval",
             "synthetic": {"scenes": 40, "density": 6, "image_size": [112, 63]},
             "options": {"layout": "schema_first", "views": "front", "direct_ratio": 1.0, "max_objects": 3,
-                        "answer_format": "compact"},
+                        "answer_format": "compact", "history_format": "cm_steps"},
         },
         "sft": {
             "lr_llm": 2e-3, "lr_vision": 2e-3, "lr_projector": 2e-3, "lr_scheduler": "cosine",
@@ -271,8 +273,9 @@ PROFILE_HEADER = """\
 # The demo recipe profile (what `llavida train --preset tiny` uses), as a file to copy and edit.
 # tests/test_training_config.py keeps it equal to the built-in profile (llavida_core/config.py);
 # regenerate with: python -c "from llavida_core.config import export_profile; print(export_profile('demo'), end='')"
-# Sized for 2 CPU cores: few synthetic scenes, the front view, schema_first, direct answers, at most 3
-# objects in the prompt, an lr that lets a randomly initialised model learn, small K and tau, token caps.
+# Sized for 2 CPU cores: few synthetic scenes, the front view, schema_first, direct compact answers, the ego
+# history as cm steps, at most 3 objects in the prompt, an lr that lets a randomly initialised model learn,
+# small K and tau, token caps.
 # The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
 """
 

@@ -10,6 +10,9 @@ Options (recorded in DS/metadata.json and checked at training / prediction):
 * ``variant``: ``default`` states our sign convention (x positive to the right) in the coordinate
   instruction; ``paper_verbatim`` is the appendix text word for word.
 * ``answer_format``: ``canonical`` (appendix B) or the opt-in ``compact`` line (``### traj-cm: ...``).
+* ``history_format``: ``waypoints`` (the paper's 2 s history as BEV waypoints in metres) or the opt-in
+  ``cm_steps`` (the same history as centimetre steps per 0.5 s, oldest first, written like the compact
+  answer's steps, so constant velocity is "repeat the last step"; pairs with ``answer_format: compact``).
 * ``ablations``: input side ``ego`` / ``objects``; label side ``motion`` (the ``<prediction>`` object
   forecasts), ``reasoning`` (``<think>``), ``meta_action`` (the action list). Each removes its part from both
   the instruction and the answer. ``object_history`` adds each object's 2 s history to the perception string.
@@ -51,6 +54,8 @@ class PromptOptions(BaseModel):
     # "compact" is the opt-in one-line answer (answer.format_compact: ~49 instead of ~116 Qwen tokens for the
     # action list + trajectory); never the default. It always carries the action codes.
     answer_format: Literal["canonical", "compact"] = "canonical"
+    # "cm_steps" is the opt-in history written as the compact answer's cm steps; never the default.
+    history_format: Literal["waypoints", "cm_steps"] = "waypoints"
 
 
 # ---------------------------------------------------------------- constant text (appendix B)
@@ -112,13 +117,30 @@ def _valid_points(points, mask) -> list:
     return [p for p, keep in zip(points, m) if keep > 0]
 
 
-def ego_text(record: dict) -> str:
-    """Speed, acceleration, yaw rate, 2 s history waypoints, mission goal; two decimals."""
+def history_cm_steps(points, mask) -> str:
+    """The 2 s history as cm steps ``dx,dy;...`` (oldest first, the last one ends at the ego, (0, 0)).
+
+    Positions are rounded to cm before differencing, like ``answer.format_compact``. A step is written only
+    between two valid neighbours, so a missing waypoint never makes a 1 s step look like a 0.5 s one.
+    """
+    m = np.asarray(mask, dtype=np.float64).reshape(len(points), -1)[:, 0] if len(points) else np.zeros(0)
+    cm = np.rint(np.vstack([np.asarray(points, dtype=np.float64).reshape(-1, 2), [[0.0, 0.0]]]) * 100)
+    valid = np.append(m > 0, True)
+    steps = [cm[i + 1] - cm[i] for i in range(len(cm) - 1) if valid[i] and valid[i + 1]]
+    return ";".join(f"{int(dx)},{int(dy)}" for dx, dy in steps) if steps else "none"
+
+
+def ego_text(record: dict, history_format: str = "waypoints") -> str:
+    """Speed, acceleration, yaw rate, 2 s history (waypoints or cm steps), mission goal; two decimals."""
     ego = record["ego"]
-    hist = _valid_points(record["ego_history"], record["ego_history_mask"])
-    hist_s = format_trajectory(hist) if hist else "none"
+    if history_format == "cm_steps":
+        hist_s = "2-second history in cm steps per 0.5 s " + history_cm_steps(record["ego_history"],
+                                                                            record["ego_history_mask"])
+    else:
+        hist = _valid_points(record["ego_history"], record["ego_history_mask"])
+        hist_s = "2-second history waypoints " + (format_trajectory(hist) if hist else "none")
     return (f"speed {_f(ego['speed_mps'])} m/s, acceleration {_f(ego['acceleration_mps2'])} m/s^2, "
-            f"yaw rate {_f(ego['yaw_rate_radps'])} rad/s, 2-second history waypoints {hist_s}, "
+            f"yaw rate {_f(ego['yaw_rate_radps'])} rad/s, {hist_s}, "
             f"mission goal: {MISSION_TEXT.get(ego['mission_goal'], ego['mission_goal'])}")
 
 
@@ -156,7 +178,7 @@ def sample_text(record: dict, options: PromptOptions) -> str:
     ab = options.ablations
     out = ""
     if ab.ego:
-        out += f"The current state information of the ego-vehicle is: {ego_text(record)}. "
+        out += f"The current state information of the ego-vehicle is: {ego_text(record, options.history_format)}. "
     if ab.objects:
         out += ("The current perceived notable objects are listed here: "
                 f"{perception_text(record['objects'], options.object_history)}. ")
@@ -189,14 +211,13 @@ def answer_text(record: dict, options: PromptOptions, direct: bool | None = None
     direct = record.get("direct", False) if direct is None else direct
     ab = options.ablations
     reasoning = record.get("reasoning") or {}
+    compact = options.answer_format == "compact"
     text = format_answer(
-        record["ego_future"], record["meta_actions"],
+        record["ego_future"], record["meta_actions"] if ab.meta_action or not compact else None,
         prediction=reasoning.get("prediction") if ab.motion else None,
         reasoning=reasoning.get("text") if ab.reasoning else None,
-        direct=direct, compact=options.answer_format == "compact")
-    if not ab.meta_action and options.answer_format == "compact":
-        raise ValueError("the compact answer always carries the meta-actions: it cannot drop them")
-    if not ab.meta_action:
+        direct=direct, compact=compact)
+    if not ab.meta_action and not compact:
         text = text.replace(f"{ACTION_HEADER} {format_actions(record['meta_actions'])}\n\n", "", 1)
     return text
 

@@ -10,6 +10,7 @@ from llavida_core.answer import (
     SPAN_TRAJECTORY,
     answer_spans,
     format_answer,
+    format_compact,
     parse_answer,
     token_span_ids,
 )
@@ -93,3 +94,15 @@ def test_compact_form_round_trips_at_centimetres_and_is_self_identifying():
 def test_compact_with_five_waypoints_is_unparsed():
     parsed = parse_answer("### traj-cm: SM,SM,SM;1,2;1,2;1,2;1,2;1,2")
     assert parsed.trajectory is None and "6 waypoints" in parsed.reason
+
+
+def test_compact_without_meta_actions_for_the_ablation():
+    text = format_compact(TRAJ, None)
+    assert text == "### traj-cm: 10,450;15,450;-65,450;140,450;50,450;50,454"
+    parsed = parse_answer(text)
+    assert parsed.format == "compact" and parsed.meta_actions is None
+    np.testing.assert_allclose(parsed.trajectory, np.round(TRAJ, 2), atol=1e-9)
+    spans = [(text[s:e], k) for s, e, k in answer_spans(text)]
+    assert spans == [("10,450;15,450;-65,450;140,450;50,450;50,454", SPAN_TRAJECTORY)]
+    # malformed codes are not mistaken for a code-less answer
+    assert parse_answer("### traj-cm: SM,SM;10,450;15,450;-65,450;140,450;50,450;50,454").trajectory is None

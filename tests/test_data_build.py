@@ -359,3 +359,22 @@ def test_direct_ratio_schema_first_front(synth_root, tmp_path):  # noqa: F811
         ans = r["conversations"][1]["content"][0]["text"]
         assert ans.startswith("### Correct action:") == r["direct"]
         assert r["reasoning"]["text"]  # kept for re-rendering even when the answer is direct
+
+
+def test_compact_answers_and_cm_step_history_from_the_cli(synth_root, tmp_path):  # noqa: F811
+    from llavida_core.answer import parse_answer
+    from llavida_core.prompts import history_cm_steps
+
+    code = run_cli(["build-dataset", "--dataroot", str(synth_root), "--version", VERSION, "--output",
+                    str(tmp_path / "DS"), "--split", "val", "--layout", "schema_first", "--views", "front",
+                    "--direct-ratio", "1", "--answer-format", "compact", "--history-format", "cm_steps"])
+    assert code == 0
+    ds = load_dataset(tmp_path / "DS")
+    assert ds.metadata["options"]["history_format"] == "cm_steps"
+    assert ds.prompt_options().history_format == "cm_steps" and ds.prompt_options().answer_format == "compact"
+    for r in ds.records("val"):
+        text = r["conversations"][0]["content"][-1]["text"]
+        steps = history_cm_steps(r["ego_history"], r["ego_history_mask"])
+        assert f"history in cm steps per 0.5 s {steps}," in text and "history waypoints" not in text
+        parsed = parse_answer(r["conversations"][1]["content"][0]["text"])
+        assert parsed.format == "compact" and np.allclose(parsed.trajectory, r["ego_future"], atol=0.005)

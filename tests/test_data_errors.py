@@ -92,3 +92,10 @@ def test_export_errors(capsys, tmp_path):
     assert code == 2 and "metadata.json" in _one_line(capsys.readouterr().err.strip())
     code = run_cli(["export-llava", "--dataset", str(tmp_path / "none"), "--output", str(tmp_path / "o.json")])
     assert code == 2 and "metadata.json" in _one_line(capsys.readouterr().err.strip())
+
+
+@pytest.mark.parametrize("flag,value", [("--history-format", "metres"), ("--answer-format", "short")])
+def test_bad_prompt_format_option(capsys, synth_root, tmp_path, flag, value):  # noqa: F811
+    code, err = _build(capsys, synth_root, tmp_path / "DS", flag, value)
+    assert code == 2 and flag.strip("-").replace("-", "_") in _one_line(err)
+    assert not (tmp_path / "DS").exists()

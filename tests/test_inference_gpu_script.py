@@ -21,3 +21,20 @@ def test_gpu_latency_script_cpu_smoke(tmp_path):
     assert modes["full"]["vision_tokens"] == 6 * modes["front_only"]["vision_tokens"] == 6 * 700  # 1600x900 each
     assert modes["full"]["output_tokens"] == 4 and modes["direct"]["output_tokens"] == 2
     assert modes["kv_cache"]["cached_prefix_tokens"] > 300 and modes["front_only"]["cached_prefix_tokens"] == 0
+
+
+def test_cut_depth_keeps_widths_and_the_share_of_full_attention_blocks():
+    spec = importlib.util.spec_from_file_location("gpu_latency", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.import_llavida()
+    for name in ("qwen25vl", "internvl", "llava_next"):
+        real = module.backbone_spec(name).real_config()
+        cut = module.cut_depth(real, name, 0.25)
+        assert cut["text_config"]["hidden_size"] == real["text_config"]["hidden_size"]
+        assert cut["text_config"]["num_hidden_layers"] == round(real["text_config"]["num_hidden_layers"] / 4)
+        key = "depth" if "depth" in real["vision_config"] else "num_hidden_layers"
+        assert cut["vision_config"][key] == round(real["vision_config"][key] / 4)
+        assert real["text_config"]["num_hidden_layers"] > cut["text_config"]["num_hidden_layers"]  # a copy
+    qwen = module.cut_depth(module.backbone_spec("qwen25vl").real_config(), "qwen25vl", 0.25)
+    assert qwen["vision_config"]["fullatt_block_indexes"] == [7]  # 1 in 8 as in [7, 15, 23, 31] of 32

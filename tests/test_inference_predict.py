@@ -109,3 +109,20 @@ def test_missing_dataset_exits_2(tmp_path, capsys):
     code = run_cli(["predict", "--backbone", "qwen25vl", "--preset", "test", "--dataset", str(tmp_path / "none"),
                     "--output", str(tmp_path / "x.jsonl")])
     assert code == 2 and "dataset not found" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("key,trained,data", [
+    ("history_format", "cm_steps", "waypoints"),
+    ("object_history", True, False),
+    ("answer_format", "compact", "canonical"),
+])
+def test_every_prompt_option_a_model_saw_must_match(tmp_path, key, trained, data):
+    from llavida_core.errors import UserError
+    from llavida_core.io import write_json
+    from llavida_core.training.checkpoints import check_options
+
+    write_json(tmp_path / "llavida_training.json", {"backbone": "qwen25vl", "stage": "sft",
+                                                    "data_options": {"layout": "schema_first", key: trained}})
+    check_options(tmp_path, {"layout": "schema_first", key: trained})
+    with pytest.raises(UserError, match=f"{key}="):
+        check_options(tmp_path, {"layout": "schema_first", key: data})

@@ -11,6 +11,7 @@ from llavida_core.prompts import (
     constant_prefix,
     conversation,
     ego_text,
+    history_cm_steps,
     perception_text,
     prediction_text,
     user_message,
@@ -140,8 +141,37 @@ def test_compact_answer_format_is_opt_in_and_parses_to_the_same_labels():
     assert parsed.format == "compact" and parsed.trajectory.tolist() == rec["ego_future"]
     assert parsed.meta_actions == [tuple(a) for a in rec["meta_actions"]]
     assert PromptOptions().answer_format == "canonical"
-    with pytest.raises(ValueError):
-        answer_text(rec, PromptOptions(answer_format="compact", ablations=Ablations(meta_action=False)))
+    # the meta-action ablation: the six steps alone, still parsed, no actions
+    bare = answer_text(rec, PromptOptions(answer_format="compact", ablations=Ablations(meta_action=False)))
+    assert bare == "### traj-cm: " + compact.split(";", 1)[1]
+    parsed = parse_answer(bare)
+    assert parsed.ok and parsed.meta_actions is None and parsed.trajectory.tolist() == rec["ego_future"]
+
+
+def test_cm_steps_history_is_opt_in_and_sums_back_to_the_waypoints():
+    import numpy as np
+
+    from llavida_core.answer import format_compact
+
+    rec = make_record(direct=True)
+    assert "history waypoints [(" in ego_text(rec)  # the paper's form stays the default
+    assert PromptOptions().history_format == "waypoints"
+    text = user_message(rec, PromptOptions(history_format="cm_steps"))["content"][-1]["text"]
+    steps = history_cm_steps(rec["ego_history"], rec["ego_history_mask"])
+    assert f"2-second history in cm steps per 0.5 s {steps}, mission goal" in text and "waypoints [(" not in text
+    cm = np.array([[int(v) for v in s.split(",")] for s in steps.split(";")])
+    valid = np.asarray(rec["ego_history_mask"], dtype=float).reshape(len(rec["ego_history"]), -1)[:, 0] > 0
+    hist_cm = np.rint(np.asarray(rec["ego_history"])[valid] * 100)
+    # the steps walk from the oldest valid waypoint to the ego at (0, 0)
+    assert np.array_equal(hist_cm[0] + cm.sum(axis=0), [0, 0])
+    # a constant-velocity history reads like the compact answer's steps
+    hist = [[0.0, -18.0], [0.0, -13.5], [0.0, -9.0], [0.0, -4.5]]
+    assert history_cm_steps(hist, [1, 1, 1, 1]) == "0,450;0,450;0,450;0,450"
+    assert format_compact([[0.0, 4.5 * k] for k in range(1, 7)], [["STRAIGHT", "MAINTAIN"]] * 3).endswith(
+        ";" + ";".join(["0,450"] * 6))
+    # masked waypoints: no step across a gap, "none" without any history
+    assert history_cm_steps(hist, [1, 1, 0, 1]) == "0,450;0,450"
+    assert history_cm_steps(hist, [0, 0, 0, 0]) == "none"
 
 
 @pytest.mark.parametrize("switch,absent_prompt,absent_answer", [

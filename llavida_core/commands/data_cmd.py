@@ -48,6 +48,10 @@ def build_dataset_command(
     no_reasoning: bool = typer.Option(False, "--no-reasoning", help="Ablation: no <think> reasoning."),
     no_meta_action: bool = typer.Option(False, "--no-meta-action", help="Ablation: no meta-action list."),
     object_history: bool = typer.Option(False, "--object-history", help="Add objects' 2 s histories to the prompt."),
+    answer_format: str = typer.Option("canonical", "--answer-format",
+                                      help="canonical (the paper's) | compact (opt-in '### traj-cm:' line)."),
+    history_format: str = typer.Option("waypoints", "--history-format",
+                                       help="waypoints (the paper's) | cm_steps (opt-in ego history as cm steps)."),
     perception: str = typer.Option("gt", "--perception", help="Perception provider (gt, or NAME:SOURCE)."),
     detections: Path = typer.Option(None, "--detections",  # noqa: B008
                                     help="Detection-submission JSON (results_nusc.json) for --perception bevformer."),
@@ -94,7 +98,8 @@ def build_dataset_command(
         "prompt_variant": prompt_variant,
         "ablations": Ablations(ego=not no_ego, objects=not no_objects, motion=not no_motion,
                                reasoning=not no_reasoning, meta_action=not no_meta_action),
-        "object_history": object_history, "perception": perception, "max_objects": max_objects,
+        "object_history": object_history, "answer_format": answer_format, "history_format": history_format,
+        "perception": perception, "max_objects": max_objects,
         "thresholds": _load_thresholds(thresholds), "annotator": annotator, "on_rejected": on_rejected,
         "drop_incomplete_train": not keep_incomplete_train, "check_images": not no_check_images}
     if l0 is not None:

@@ -58,6 +58,7 @@ class BuildOptions(BaseModel):
     prompt_variant: Literal["default", "paper_verbatim"] = "default"
     object_history: bool = False  # 2 s object histories in the perception string
     answer_format: Literal["canonical", "compact"] = "canonical"  # compact: opt-in one-line answer
+    history_format: Literal["waypoints", "cm_steps"] = "waypoints"  # cm_steps: opt-in ego history form
     perception: str = "gt"
     perception_options: dict[str, Any] = {}  # passed to the provider's configure(), e.g. score_threshold
     l0: float = DEFAULT_L0_M
@@ -75,7 +76,7 @@ class BuildOptions(BaseModel):
     def prompt_options(self) -> PromptOptions:
         return PromptOptions(layout=self.layout, views=self.views, variant=self.prompt_variant,
                              ablations=self.ablations, object_history=self.object_history,
-                             answer_format=self.answer_format)
+                             answer_format=self.answer_format, history_format=self.history_format)
 
 
 def is_direct(sample_token: str, seed: int, ratio: float) -> bool:
@@ -429,7 +430,7 @@ def build_dataset(dataroot, version: str, output, *, split: str = "all", options
         "options": {"layout": options.layout, "views": options.views, "direct_ratio": options.direct_ratio,
                     "seed": options.seed, "ablations": options.ablations.model_dump(),
                     "prompt_variant": options.prompt_variant, "object_history": options.object_history,
-                    "answer_format": options.answer_format,
+                    "answer_format": options.answer_format, "history_format": options.history_format,
                     "perception": getattr(provider, "source", None) or options.perception,
                     "perception_details": provider.describe() if hasattr(provider, "describe") else None,
                     "l0": options.l0, "kappa": options.kappa,

@@ -127,7 +127,8 @@ class Dataset:
         o = self.metadata["options"]
         return PromptOptions(layout=o["layout"], views=o["views"], variant=o["prompt_variant"],
                              ablations=Ablations(**o["ablations"]), object_history=o.get("object_history", False),
-                             answer_format=o.get("answer_format", "canonical"))
+                             answer_format=o.get("answer_format", "canonical"),
+                             history_format=o.get("history_format", "waypoints"))
 
 
 def load_dataset(ds_dir) -> Dataset:
