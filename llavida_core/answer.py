@@ -53,14 +53,22 @@ def format_actions(actions) -> str:
     return "[" + ", ".join(f"['{lat}', '{lon}']" for lat, lon in actions) + "]"
 
 
+def format_cm_steps(steps_cm) -> str:
+    """``dx,dy;dx,dy;...`` of integer cm steps; dy has at least three digits (``0,045``), so the number after
+    each comma has a near-constant length: a small model's early mistake is ending dy too soon."""
+    out = []
+    for dx, dy in np.asarray(steps_cm, dtype=np.int64).reshape(-1, 2):
+        out.append(f"{int(dx)},{'-' if dy < 0 else ''}{abs(int(dy)):03d}")
+    return ";".join(out)
+
+
 def format_compact(trajectory, meta_actions) -> str:
     """``### traj-cm: SM,SM,VLD;-5,483;...``: ~34 LLaMA-3 / ~49 Qwen tokens instead of ~101 / ~116.
 
     ``meta_actions`` None (the meta-action ablation) writes the six steps alone: ``### traj-cm: -5,483;...``.
     """
     cm = np.rint(np.asarray(trajectory, dtype=np.float64).reshape(-1, 2) * 100).astype(np.int64)
-    deltas = np.diff(np.vstack([[0, 0], cm]), axis=0)
-    steps = ";".join(f"{dx},{dy}" for dx, dy in deltas)
+    steps = format_cm_steps(np.diff(np.vstack([[0, 0], cm]), axis=0))
     if meta_actions is None:
         return f"{COMPACT_HEADER} {steps}"
     codes = ",".join(LATERAL_CODES[lat] + LONGITUDINAL_CODES[lon] for lat, lon in meta_actions)

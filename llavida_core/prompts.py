@@ -27,7 +27,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from llavida_core.answer import ACTION_HEADER, format_actions, format_answer, format_trajectory
+from llavida_core.answer import ACTION_HEADER, format_actions, format_answer, format_cm_steps, format_trajectory
 
 CAMERA_ORDER = ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
 MISSION_TEXT = {"LEFT": "turn left", "RIGHT": "turn right", "FORWARD": "go straight"}
@@ -127,7 +127,7 @@ def history_cm_steps(points, mask) -> str:
     cm = np.rint(np.vstack([np.asarray(points, dtype=np.float64).reshape(-1, 2), [[0.0, 0.0]]]) * 100)
     valid = np.append(m > 0, True)
     steps = [cm[i + 1] - cm[i] for i in range(len(cm) - 1) if valid[i] and valid[i + 1]]
-    return ";".join(f"{int(dx)},{int(dy)}" for dx, dy in steps) if steps else "none"
+    return format_cm_steps(steps) if steps else "none"
 
 
 def ego_text(record: dict, history_format: str = "waypoints") -> str:

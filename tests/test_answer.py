@@ -106,3 +106,11 @@ def test_compact_without_meta_actions_for_the_ablation():
     assert spans == [("10,450;15,450;-65,450;140,450;50,450;50,454", SPAN_TRAJECTORY)]
     # malformed codes are not mistaken for a code-less answer
     assert parse_answer("### traj-cm: SM,SM;10,450;15,450;-65,450;140,450;50,450;50,454").trajectory is None
+
+
+def test_compact_dy_has_three_digits_and_round_trips():
+    traj = np.array([[0.0, 0.45], [0.03, 0.5], [0.03, 0.5], [0.03, 10.5], [0.03, 10.0], [0.03, 9.99]])
+    text = format_compact(traj, None)
+    assert text == "### traj-cm: 0,045;3,005;0,000;0,1000;0,-050;0,-001"
+    np.testing.assert_allclose(parse_answer(text).trajectory, traj, atol=1e-9)
+    assert parse_answer("### traj-cm: 0,45;3,5;0,0;0,1000;0,-50;0,-1").trajectory.tolist() == traj.tolist()
