@@ -27,7 +27,13 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
-from llavida_core.answer import ACTION_HEADER, format_actions, format_answer, format_cm_steps, format_trajectory
+from llavida_core.answer import (
+    ACTION_HEADER,
+    format_actions,
+    format_answer,
+    format_cm_steps,
+    format_trajectory,
+)
 
 CAMERA_ORDER = ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
 MISSION_TEXT = {"LEFT": "turn left", "RIGHT": "turn right", "FORWARD": "go straight"}
