@@ -37,8 +37,8 @@ sft:
   select: val_l2
   select_max_samples: 32
 tpo:
-  lr_llm: 1.0e-05
-  lr_projector: 1.0e-05
+  lr_llm: 0.0001
+  lr_projector: 0.0001
   epochs: 1
   per_device_batch: 2
   global_batch: 4
@@ -46,7 +46,7 @@ tpo:
   temperature: 1.0
   max_new_tokens: 80
   sample_batch: 8
-  max_prompts: 48
+  max_prompts: 96
   save_steps: 50
   logging_steps: 5
 eval:

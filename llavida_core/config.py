@@ -151,9 +151,9 @@ class RunConfig(_Strict):
 PROFILES: dict[str, dict] = {
     "paper": {},
     # The README's main job on 2 CPU cores (<= 10 min with build and eval): few synthetic scenes, the front
-    # view, schema_first, direct compact answers, the ego history as cm steps (the answer's own notation: the
-    # format is learnt on every seed within 800 steps, docs/benchmarks.md "Recipe"), an lr that lets a
-    # random-initialised model learn, small K and tau.
+    # view, schema_first, direct compact answers, the ego history as cm steps (the answer's own notation; with
+    # it 310 of 360 val answers parse over three seeds, against 220 before: docs/benchmarks.md "Recipe"), an lr
+    # that lets a random-initialised model learn, small K and tau.
     "demo": {
         "data": {
             # v1.0-trainval: the mini split has only 10 scene names; 10 scenes (272 train samples) overfit.
@@ -169,8 +169,10 @@ PROFILES: dict[str, dict] = {
             "select_max_samples": 32,
         },
         "tpo": {
-            "lr_llm": 1e-5, "lr_projector": 1e-5, "epochs": 1, "per_device_batch": 2, "global_batch": 4,
-            "k": 4, "temperature": 1.0, "max_new_tokens": 80, "sample_batch": 8, "max_prompts": 48,
+            # lr 1e-4 on 96 prompts: TPO lifts the val parse rate over 80 % on all three seeds measured
+            # (docs/benchmarks.md "Recipe"); 1e-5 on 48 prompts changed almost nothing.
+            "lr_llm": 1e-4, "lr_projector": 1e-4, "epochs": 1, "per_device_batch": 2, "global_batch": 4,
+            "k": 4, "temperature": 1.0, "max_new_tokens": 80, "sample_batch": 8, "max_prompts": 96,
             "save_steps": 50, "logging_steps": 5,
         },
         "eval": {"max_new_tokens": 80, "batch_size": 16, "direct_prefill": False, "max_samples": 120},
