@@ -216,13 +216,10 @@ def _parse_compact(text: str) -> ParsedAnswer:
     m = _COMPACT_RE.match(text, at + len(COMPACT_HEADER))
     if not m:
         return ParsedAnswer(None, None, "compact answer does not hold 3 action codes and 6 waypoints", "compact")
-    actions = [] if m.group(1) is not None else None
-    for code in m.groups()[:3] if actions is not None else ():
-        lat, lon = _LAT_FROM_CODE.get(code[:-1]), _LON_FROM_CODE.get(code[-1])
-        if lat is None or lon is None:
-            actions = None
-            break
-        actions.append((lat, lon))
+    actions = None
+    if m.group(1) is not None:  # the codes are absent under the meta-action ablation
+        pairs = [(_LAT_FROM_CODE.get(c[:-1]), _LON_FROM_CODE.get(c[-1])) for c in m.groups()[:3]]
+        actions = None if any(None in p for p in pairs) else pairs
     deltas = np.array([[int(v) for v in pair.split(",")] for pair in m.group(4).split(";")], dtype=np.int64)
     return ParsedAnswer(np.cumsum(deltas, axis=0) / 100.0, actions, None, "compact")
 
