@@ -58,7 +58,7 @@ class PromptOptions(BaseModel):
     ablations: Ablations = Ablations()
     object_history: bool = False
     # "compact" is the opt-in one-line answer (answer.format_compact: ~49 instead of ~116 Qwen tokens for the
-    # action list + trajectory); never the default. It always carries the action codes.
+    # action list + trajectory); never the default. It carries the action codes unless meta_action is ablated.
     answer_format: Literal["canonical", "compact"] = "canonical"
     # "cm_steps" is the opt-in history written as the compact answer's cm steps; never the default.
     history_format: Literal["waypoints", "cm_steps"] = "waypoints"
