@@ -2,8 +2,8 @@
 # tests/test_training_config.py keeps it equal to the built-in profile (llavida_core/config.py);
 # regenerate with: python -c "from llavida_core.config import export_profile; print(export_profile('demo'), end='')"
 # Sized for 2 CPU cores: few synthetic scenes, the front view, schema_first, direct compact answers, the ego
-# history as cm steps, at most 3 objects in the prompt, an lr that lets a randomly initialised model learn,
-# small K and tau, token caps.
+# history as cm steps, the brief instruction, at most 3 objects in the prompt, an lr that lets a randomly
+# initialised model learn, small K and tau, token caps.
 # The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
 profile: demo
 data:
@@ -21,6 +21,7 @@ data:
     max_objects: 3
     answer_format: compact
     history_format: cm_steps
+    instruction: brief
 sft:
   lr_llm: 0.002
   lr_vision: 0.002

@@ -152,15 +152,16 @@ PROFILES: dict[str, dict] = {
     "paper": {},
     # The README's main job on 2 CPU cores (<= 10 min with build and eval): few synthetic scenes, the front
     # view, schema_first, direct compact answers, the ego history as cm steps (the answer's own notation; with
-    # it 310 of 360 val answers parse over three seeds, against 220 before: docs/benchmarks.md "Recipe"), an lr
-    # that lets a random-initialised model learn, small K and tau.
+    # it 310 of 360 val answers parse over three seeds, against 220 before: docs/benchmarks.md "Recipe"), the
+    # brief instruction (75 instead of 365 constant tokens: SFT steps ~1.6x faster), an lr that lets a
+    # random-initialised model learn, small K and tau.
     "demo": {
         "data": {
             # v1.0-trainval: the mini split has only 10 scene names; 10 scenes (272 train samples) overfit.
             "version": "v1.0-trainval",
             "synthetic": {"scenes": 40, "density": 6, "image_size": [112, 63]},
             "options": {"layout": "schema_first", "views": "front", "direct_ratio": 1.0, "max_objects": 3,
-                        "answer_format": "compact", "history_format": "cm_steps"},
+                        "answer_format": "compact", "history_format": "cm_steps", "instruction": "brief"},
         },
         "sft": {
             "lr_llm": 2e-3, "lr_vision": 2e-3, "lr_projector": 2e-3, "lr_scheduler": "cosine",
@@ -276,8 +277,8 @@ PROFILE_HEADER = """\
 # tests/test_training_config.py keeps it equal to the built-in profile (llavida_core/config.py);
 # regenerate with: python -c "from llavida_core.config import export_profile; print(export_profile('demo'), end='')"
 # Sized for 2 CPU cores: few synthetic scenes, the front view, schema_first, direct compact answers, the ego
-# history as cm steps, at most 3 objects in the prompt, an lr that lets a randomly initialised model learn,
-# small K and tau, token caps.
+# history as cm steps, the brief instruction, at most 3 objects in the prompt, an lr that lets a randomly
+# initialised model learn, small K and tau, token caps.
 # The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
 """
 

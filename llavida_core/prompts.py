@@ -13,6 +13,9 @@ Options (recorded in DS/metadata.json and checked at training / prediction):
 * ``history_format``: ``waypoints`` (the paper's 2 s history as BEV waypoints in metres) or the opt-in
   ``cm_steps`` (the same history as centimetre steps per 0.5 s, oldest first, written like the compact
   answer's steps, so constant velocity is "repeat the last step"; pairs with ``answer_format: compact``).
+* ``instruction``: ``paper`` (appendix B's task, action pool and coordinate text) or the opt-in ``brief`` (a
+  one-sentence task naming the answer's own grammar and the sign convention: ~50 instead of ~430 tokens of
+  constant text with the tiny tokenizer, which is most of a front-view prompt).
 * ``ablations``: input side ``ego`` / ``objects``; label side ``motion`` (the ``<prediction>`` object
   forecasts), ``reasoning`` (``<think>``), ``meta_action`` (the action list). Each removes its part from both
   the instruction and the answer. ``object_history`` adds each object's 2 s history to the perception string.
@@ -62,6 +65,8 @@ class PromptOptions(BaseModel):
     answer_format: Literal["canonical", "compact"] = "canonical"
     # "cm_steps" is the opt-in history written as the compact answer's cm steps; never the default.
     history_format: Literal["waypoints", "cm_steps"] = "waypoints"
+    # "brief" is the opt-in short task text that names the answer's own grammar; never the default.
+    instruction: Literal["paper", "brief"] = "paper"
 
 
 # ---------------------------------------------------------------- constant text (appendix B)
@@ -100,8 +105,34 @@ def views_for(options: PromptOptions) -> tuple[str, ...]:
     return CAMERA_ORDER if options.views == "all" else ("CAM_FRONT",)
 
 
+# The opt-in brief instruction: the same task in a few words, naming the answer format the model writes
+# (the paper's text asks for list-of-lists and tuples even when the answer is the compact line).
+BRIEF_CAMERA = {"all": "Six camera images: rear, rear-left, rear-right, front, front-left, front-right. ",
+                "front": "One front camera image. "}
+BRIEF_TASK = {
+    "compact": "<task> Plan 3 s: ### traj-cm: {codes}6 steps dx,dy in cm per 0.5 s. </task> ",
+    "canonical": ("<task> Plan 3 s. {reason}Answer {codes}### 3-second trajectory: "
+                  "[(x1,y1), ..., (x6,y6)] in metres, one per 0.5 s. </task> "),
+}
+BRIEF_CODES = {"compact": "3 action codes, one per second; ", "canonical": "### Correct action: 3 [LAT, LON] pairs, "}
+BRIEF_COORDINATES = "x right, y forward, you at (0,0)."
+
+
+def camera_sentence(options: PromptOptions) -> str:
+    return (BRIEF_CAMERA if options.instruction == "brief" else CAMERA_SENTENCE)[options.views]
+
+
+def brief_instruction(options: PromptOptions) -> str:
+    ab = options.ablations
+    codes = BRIEF_CODES[options.answer_format] if ab.meta_action else ""
+    reason = "Reason about the objects first. " if ab.motion or ab.reasoning else ""
+    return BRIEF_TASK[options.answer_format].format(codes=codes, reason=reason) + BRIEF_COORDINATES
+
+
 def instruction_text(options: PromptOptions) -> str:
     """The constant part: task, action pool, coordinate instruction (no camera sentence)."""
+    if options.instruction == "brief":
+        return brief_instruction(options)
     ab = options.ablations
     task = (TASK_MOTION if ab.motion else "") + (TASK_REASONING if ab.reasoning else "") \
         + (TASK_META if ab.meta_action else "") + TASK_TRAJECTORY
@@ -195,7 +226,7 @@ def sample_text(record: dict, options: PromptOptions) -> str:
 def user_message(record: dict, options: PromptOptions) -> dict:
     """The user turn in the generic message format; image items carry ``view``."""
     images = [{"type": "image", "view": v} for v in views_for(options)]
-    camera = CAMERA_SENTENCE[options.views]
+    camera = camera_sentence(options)
     if options.layout == "paper":
         text = camera + sample_text(record, options) + instruction_text(options)
         content = images + [{"type": "text", "text": text}]
@@ -209,7 +240,7 @@ def user_message(record: dict, options: PromptOptions) -> dict:
 
 def constant_prefix(options: PromptOptions) -> str:
     """The byte-identical leading text of every ``schema_first`` user turn."""
-    return CAMERA_SENTENCE[options.views] + instruction_text(options)
+    return camera_sentence(options) + instruction_text(options)
 
 
 def answer_text(record: dict, options: PromptOptions, direct: bool | None = None) -> str:

@@ -12,6 +12,7 @@ from data_fixtures import built_ds, run_cli, synth_root  # noqa: F401  (session 
 from pyquaternion import Quaternion
 
 from llavida_core.data.dataset import load_dataset
+from llavida_core.prompts import constant_prefix
 
 VERSION = "v1.0-mini"
 
@@ -367,11 +368,15 @@ def test_compact_answers_and_cm_step_history_from_the_cli(synth_root, tmp_path):
 
     code = run_cli(["build-dataset", "--dataroot", str(synth_root), "--version", VERSION, "--output",
                     str(tmp_path / "DS"), "--split", "val", "--layout", "schema_first", "--views", "front",
-                    "--direct-ratio", "1", "--answer-format", "compact", "--history-format", "cm_steps"])
+                    "--direct-ratio", "1", "--answer-format", "compact", "--history-format", "cm_steps",
+                    "--instruction", "brief"])
     assert code == 0
     ds = load_dataset(tmp_path / "DS")
-    assert ds.metadata["options"]["history_format"] == "cm_steps"
+    assert ds.metadata["options"]["history_format"] == "cm_steps" and ds.metadata["options"]["instruction"] == "brief"
     assert ds.prompt_options().history_format == "cm_steps" and ds.prompt_options().answer_format == "compact"
+    assert ds.prompt_options().instruction == "brief"
+    assert {r["conversations"][0]["content"][0]["text"] for r in ds.records("val")} == \
+        {constant_prefix(ds.prompt_options())}  # re-rendered from the metadata: the same constant text
     for r in ds.records("val"):
         text = r["conversations"][0]["content"][-1]["text"]
         steps = history_cm_steps(r["ego_history"], r["ego_history_mask"])

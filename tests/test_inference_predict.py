@@ -113,6 +113,7 @@ def test_missing_dataset_exits_2(tmp_path, capsys):
 
 @pytest.mark.parametrize("key,trained,data", [
     ("history_format", "cm_steps", "waypoints"),
+    ("instruction", "brief", "paper"),
     ("object_history", True, False),
     ("answer_format", "compact", "canonical"),
 ])

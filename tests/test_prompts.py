@@ -196,3 +196,25 @@ def test_input_ablations():
     assert "notable objects are listed" not in text and "state information of the ego-vehicle" in text
     msg = user_message(rec, PromptOptions(layout="schema_first", ablations=Ablations(ego=False, objects=False)))
     assert msg["content"][-1]["type"] == "image"  # no per-sample text at all
+
+
+def test_brief_instruction_is_opt_in_short_and_names_the_answer_grammar():
+    rec = make_record(direct=True)
+    paper = PromptOptions(layout="schema_first", views="front", answer_format="compact")
+    brief = paper.model_copy(update={"instruction": "brief"})
+    assert PromptOptions().instruction == "paper" and "<meta action pool>" in constant_prefix(paper)
+    head = constant_prefix(brief)
+    assert len(head) < len(constant_prefix(paper)) / 4
+    assert "### traj-cm:" in head and "3 action codes" in head and "x right" in head
+    assert "<meta action pool>" not in head and "camera" in head.lower()
+    # the per-sample part is the paper's; the brief text is the constant part of every schema_first turn
+    msg = user_message(rec, brief)["content"]
+    assert msg[0]["text"] == head and msg[-1]["text"] == user_message(rec, paper)["content"][-1]["text"]
+    # the text follows the answer format and the meta-action ablation
+    no_meta = brief.model_copy(update={"ablations": Ablations(meta_action=False)})
+    assert "action codes" not in constant_prefix(no_meta) and "### traj-cm:" in constant_prefix(no_meta)
+    canonical = brief.model_copy(update={"answer_format": "canonical"})
+    assert "### 3-second trajectory:" in constant_prefix(canonical) and "### Correct action:" in constant_prefix(canonical)
+    six = canonical.model_copy(update={"views": "all", "layout": "paper"})
+    text = user_message(rec, six)["content"][-1]["text"]
+    assert text.startswith("Six camera images: rear, rear-left") and text.endswith("you at (0,0).")

@@ -52,6 +52,8 @@ def build_dataset_command(
                                       help="canonical (the paper's) | compact (opt-in '### traj-cm:' line)."),
     history_format: str = typer.Option("waypoints", "--history-format",
                                        help="waypoints (the paper's) | cm_steps (opt-in ego history as cm steps)."),
+    instruction: str = typer.Option("paper", "--instruction",
+                                    help="paper (appendix B's task text) | brief (opt-in one-sentence task)."),
     perception: str = typer.Option("gt", "--perception", help="Perception provider (gt, or NAME:SOURCE)."),
     detections: Path = typer.Option(None, "--detections",  # noqa: B008
                                     help="Detection-submission JSON (results_nusc.json) for --perception bevformer."),
@@ -99,6 +101,7 @@ def build_dataset_command(
         "ablations": Ablations(ego=not no_ego, objects=not no_objects, motion=not no_motion,
                                reasoning=not no_reasoning, meta_action=not no_meta_action),
         "object_history": object_history, "answer_format": answer_format, "history_format": history_format,
+        "instruction": instruction,
         "perception": perception, "max_objects": max_objects,
         "thresholds": _load_thresholds(thresholds), "annotator": annotator, "on_rejected": on_rejected,
         "drop_incomplete_train": not keep_incomplete_train, "check_images": not no_check_images}

@@ -59,6 +59,7 @@ class BuildOptions(BaseModel):
     object_history: bool = False  # 2 s object histories in the perception string
     answer_format: Literal["canonical", "compact"] = "canonical"  # compact: opt-in one-line answer
     history_format: Literal["waypoints", "cm_steps"] = "waypoints"  # cm_steps: opt-in ego history form
+    instruction: Literal["paper", "brief"] = "paper"  # brief: opt-in short task text
     perception: str = "gt"
     perception_options: dict[str, Any] = {}  # passed to the provider's configure(), e.g. score_threshold
     l0: float = DEFAULT_L0_M
@@ -76,7 +77,8 @@ class BuildOptions(BaseModel):
     def prompt_options(self) -> PromptOptions:
         return PromptOptions(layout=self.layout, views=self.views, variant=self.prompt_variant,
                              ablations=self.ablations, object_history=self.object_history,
-                             answer_format=self.answer_format, history_format=self.history_format)
+                             answer_format=self.answer_format, history_format=self.history_format,
+                             instruction=self.instruction)
 
 
 def is_direct(sample_token: str, seed: int, ratio: float) -> bool:
@@ -431,6 +433,7 @@ def build_dataset(dataroot, version: str, output, *, split: str = "all", options
                     "seed": options.seed, "ablations": options.ablations.model_dump(),
                     "prompt_variant": options.prompt_variant, "object_history": options.object_history,
                     "answer_format": options.answer_format, "history_format": options.history_format,
+                    "instruction": options.instruction,
                     "perception": getattr(provider, "source", None) or options.perception,
                     "perception_details": provider.describe() if hasattr(provider, "describe") else None,
                     "l0": options.l0, "kappa": options.kappa,

@@ -128,7 +128,8 @@ class Dataset:
         return PromptOptions(layout=o["layout"], views=o["views"], variant=o["prompt_variant"],
                              ablations=Ablations(**o["ablations"]), object_history=o.get("object_history", False),
                              answer_format=o.get("answer_format", "canonical"),
-                             history_format=o.get("history_format", "waypoints"))
+                             history_format=o.get("history_format", "waypoints"),
+                             instruction=o.get("instruction", "paper"))
 
 
 def load_dataset(ds_dir) -> Dataset:

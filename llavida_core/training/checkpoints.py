@@ -16,7 +16,7 @@ TRAINING_FILE = "llavida_training.json"
 # Options that change what the model sees; a prediction must use the same ones. (``perception`` is not
 # here: the paper trains on GT objects and evaluates on detections. ``direct_ratio`` is a mixing ratio.)
 MATCHED_OPTIONS = ("layout", "views", "ablations", "prompt_variant", "object_history", "answer_format",
-                   "history_format")
+                   "history_format", "instruction")
 
 
 def save_model(loaded, directory, *, backbone: str, data_options: dict, stage: str, extra: dict | None = None):
