@@ -7,7 +7,7 @@ built with random weights directly on the device in bf16, and llavida's own infe
     full        six views, paper layout, reasoning answer
     direct      + direct output
     front_only  + front camera only
-    kv_cache    + schema_first layout, constant prefix KV cache (computed once)
+    kv_cache    + system layout (the constant text as a system turn), its prefix KV cache (computed once)
     compact     + compact answer serialisation (the lever the paper lacks)
 
 Inputs are real-shaped: the appendix-B prompt of a representative sample (9 key objects) rendered with the
@@ -57,8 +57,8 @@ MODES = {  # name: (layout, views, answer form, prefix cache)
     "full": ("paper", "all", "full", False),
     "direct": ("paper", "all", "direct", False),
     "front_only": ("paper", "front", "direct", False),
-    "kv_cache": ("schema_first", "front", "direct", True),
-    "compact": ("schema_first", "front", "compact", True),
+    "kv_cache": ("system", "front", "direct", True),  # as llavida_core.inference.bench.LATENCY_MODES
+    "compact": ("system", "front", "compact", True),
 }
 IMAGE_HW = (900, 1600)
 RATIOS = {  # name: (mode, mode, field) = first / second
@@ -295,7 +295,7 @@ def run_backbone(name: str, args, device, dtype) -> dict:
     from llavida_core.answer import COMPACT_HEADER, DIRECT_TRIGGER
     from llavida_core.backbone import Encoded
     from llavida_core.inference.engine import PrefixCache, generate
-    from llavida_core.prompts import PromptOptions, user_message
+    from llavida_core.prompts import PromptOptions, prompt_messages
 
     spec = backbone_spec(name)
     config = spec.real_config()
@@ -319,7 +319,7 @@ def run_backbone(name: str, args, device, dtype) -> dict:
         if args.modes and mode not in args.modes:
             continue
         kwargs, counts, wrappers = vision[views]
-        messages = [user_message(record, PromptOptions(layout=layout, views=views))]
+        messages = prompt_messages(record, PromptOptions(layout=layout, views=views))
         prefix = {"full": "", "direct": DIRECT_TRIGGER, "compact": COMPACT_HEADER}[answer]
         inputs = encode_prompt(spec, ids, messages, counts, wrappers, prefix, mm_types=name == "qwen25vl")
         inputs.update({k: (v.to(dtype) if v.is_floating_point() else v) for k, v in kwargs.items()})

@@ -4,7 +4,10 @@ Options (recorded in DS/metadata.json and checked at training / prediction):
 
 * ``layout``: ``paper`` (images, then the appendix's one human string) or ``schema_first`` (every constant
   part — camera sentence, task, action pool, coordinate instruction — first and byte-identical across samples,
-  then the images, then the per-sample ego / perception text), so a prefix KV cache covers the constant part.
+  then the images, then the per-sample ego / perception text), so a prefix KV cache covers the constant part;
+  or ``system`` (the same constant text as a system turn, then a user turn with the images and the per-sample
+  text: templates that render a turn's images before its text, like LLaVA-NeXT's, keep the constant part
+  ahead of the first image only this way).
 * ``views``: ``all`` (six cameras in the paper's order rear, rear-left, rear-right, front, front-left,
   front-right) or ``front`` (CAM_FRONT only; the camera sentence changes with it).
 * ``variant``: ``default`` states our sign convention (x positive to the right) in the coordinate
@@ -55,7 +58,7 @@ class Ablations(BaseModel):
 class PromptOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    layout: Literal["paper", "schema_first"] = "paper"
+    layout: Literal["paper", "schema_first", "system"] = "paper"
     views: Literal["all", "front"] = "all"
     variant: Literal["default", "paper_verbatim"] = "default"
     ablations: Ablations = Ablations()
@@ -230,6 +233,9 @@ def user_message(record: dict, options: PromptOptions) -> dict:
     if options.layout == "paper":
         text = camera + sample_text(record, options) + instruction_text(options)
         content = images + [{"type": "text", "text": text}]
+    elif options.layout == "system":  # the constant text is the system turn (prompt_messages)
+        per_sample = sample_text(record, options).rstrip()
+        content = images + ([{"type": "text", "text": per_sample}] if per_sample else [])
     else:
         content = [{"type": "text", "text": camera + instruction_text(options)}] + images
         per_sample = sample_text(record, options).rstrip()
@@ -239,8 +245,16 @@ def user_message(record: dict, options: PromptOptions) -> dict:
 
 
 def constant_prefix(options: PromptOptions) -> str:
-    """The byte-identical leading text of every ``schema_first`` user turn."""
+    """The byte-identical leading text of every ``schema_first`` user turn (the ``system`` layout's system turn)."""
     return camera_sentence(options) + instruction_text(options)
+
+
+def prompt_messages(record: dict, options: PromptOptions) -> list[dict]:
+    """The prompt turns: the user turn, after a system turn holding the constant text with layout ``system``."""
+    user = user_message(record, options)
+    if options.layout != "system":
+        return [user]
+    return [{"role": "system", "content": [{"type": "text", "text": constant_prefix(options)}]}, user]
 
 
 def answer_text(record: dict, options: PromptOptions, direct: bool | None = None) -> str:
@@ -260,5 +274,5 @@ def answer_text(record: dict, options: PromptOptions, direct: bool | None = None
 
 
 def conversation(record: dict, options: PromptOptions, direct: bool | None = None) -> list[dict]:
-    return [user_message(record, options),
+    return [*prompt_messages(record, options),
             {"role": "assistant", "content": [{"type": "text", "text": answer_text(record, options, direct)}]}]

@@ -383,3 +383,23 @@ def test_compact_answers_and_cm_step_history_from_the_cli(synth_root, tmp_path):
         assert f"history in cm steps per 0.5 s {steps}," in text and "history waypoints" not in text
         parsed = parse_answer(r["conversations"][1]["content"][0]["text"])
         assert parsed.format == "compact" and np.allclose(parsed.trajectory, r["ego_future"], atol=0.005)
+
+
+def test_system_layout_from_the_cli_keeps_the_constant_text_ahead_of_the_images(synth_root, tmp_path):  # noqa: F811
+    from llavida_core.plugins import load_registry
+    from llavida_core.training.data import DatasetDir, load_samples
+
+    code = run_cli(["build-dataset", "--dataroot", str(synth_root), "--version", VERSION, "--output",
+                    str(tmp_path / "DS"), "--split", "val", "--layout", "system", "--views", "front"])
+    assert code == 0
+    ds = load_dataset(tmp_path / "DS")
+    head = constant_prefix(ds.prompt_options())
+    assert ds.prompt_options().layout == "system"
+    for r in ds.records("val"):
+        assert [m["role"] for m in r["conversations"]] == ["system", "user", "assistant"]
+        assert r["conversations"][0]["content"][0]["text"] == head
+    # LLaVA-NeXT renders a turn's images before its text: the system turn still comes first
+    loaded = load_registry().backbone("llava_next").preset("test")
+    sample = load_samples(DatasetDir(tmp_path / "DS"), "val", limit=1)[0]
+    text = loaded.processor.apply_chat_template(sample.messages, tokenize=False, add_generation_prompt=True)
+    assert text.index(head) < text.index("<image>") and sample.answer

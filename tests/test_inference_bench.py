@@ -36,7 +36,8 @@ def test_latency_cases_follow_table5(bench_ds, qwen_test):
     assert out["direct"] < 0.3 * out["full"] and out["compact"] < 0.6 * out["kv_cache"]
     assert out["kv_cache"] == out["front_only"] == out["direct"]
     assert prompt["front_only"] < 0.7 * prompt["direct"]  # six views -> one
-    assert abs(prompt["kv_cache"] - prompt["front_only"]) <= 4  # schema_first reorders the same text
+    # the system layout moves the same text into a system turn (Qwen then drops its default system prompt)
+    assert abs(prompt["kv_cache"] - prompt["front_only"]) <= 12
 
 
 def test_latency_modes(bench_ds, qwen_test):

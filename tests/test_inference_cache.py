@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from inference_fixtures import BACKBONES, CONSTANT, loaded_and_items, reference_logits
+from inference_fixtures import BACKBONES, CONSTANT, PER_SAMPLE, _image, loaded_and_items, reference_logits
 
 
 @pytest.mark.parametrize("name", BACKBONES)
@@ -31,6 +31,27 @@ def test_schema_first_prefix_covers_the_constant_text(name):
     state = prefill(loaded, [items[0]], prefix_cache=PrefixCache(loaded))
     n_const = len(loaded.tokenizer(CONSTANT, add_special_tokens=False)["input_ids"])
     assert state.prefix_tokens >= n_const
+
+
+@pytest.mark.parametrize("name", BACKBONES)
+def test_system_layout_prefix_covers_the_constant_text_on_every_template(name):
+    """The constant text as a system turn is cached with every template, LLaVA-NeXT's (images before a turn's
+    text, so schema_first caches only the template's header there) included; logits as without the cache."""
+    from llavida_core.inference.engine import PrefixCache, prefill
+
+    loaded, items = loaded_and_items(name)
+    n_const = len(loaded.tokenizer(CONSTANT, add_special_tokens=False)["input_ids"])
+    cache = PrefixCache(loaded)
+    for i, text in enumerate(PER_SAMPLE):
+        messages = [{"role": "system", "content": [{"type": "text", "text": CONSTANT}]},
+                    {"role": "user", "content": [{"type": "image"}, {"type": "text", "text": text}]}]
+        item = loaded.encode(messages, [_image(i)])
+        state = prefill(loaded, [item], prefix_cache=cache)
+        assert state.prefix_tokens >= n_const
+        assert (state.logits[0] - reference_logits(loaded, item)).abs().max().item() < 1e-5
+    assert (cache.misses, cache.hits) == (1, 1)
+    schema_first = prefill(loaded, [items[0]], prefix_cache=PrefixCache(loaded)).prefix_tokens
+    assert (schema_first < n_const) == (name == "llava_next")
 
 
 def test_batched_prefill_with_middle_padding_matches_each_alone():

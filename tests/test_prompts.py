@@ -218,3 +218,20 @@ def test_brief_instruction_is_opt_in_short_and_names_the_answer_grammar():
     six = canonical.model_copy(update={"views": "all", "layout": "paper"})
     text = user_message(rec, six)["content"][-1]["text"]
     assert text.startswith("Six camera images: rear, rear-left") and text.endswith("you at (0,0).")
+
+
+def test_system_layout_puts_the_constant_text_in_a_system_turn():
+    from llavida_core.prompts import prompt_messages
+
+    rec = make_record(direct=True)
+    schema = PromptOptions(layout="schema_first", views="front")
+    system = schema.model_copy(update={"layout": "system"})
+    conv = conversation(rec, system)
+    assert [m["role"] for m in conv] == ["system", "user", "assistant"]
+    assert conv[0]["content"] == [{"type": "text", "text": constant_prefix(system)}]
+    assert [c["type"] for c in conv[1]["content"]] == ["image", "text"]
+    assert conv[1]["content"][-1] == user_message(rec, schema)["content"][-1]  # the per-sample text
+    assert conv[2] == conversation(rec, schema)[1]
+    assert prompt_messages(rec, system) == conv[:2] and prompt_messages(rec, schema) == [user_message(rec, schema)]
+    both_out = system.model_copy(update={"ablations": Ablations(ego=False, objects=False)})
+    assert [c["type"] for c in user_message(rec, both_out)["content"]] == ["image"]

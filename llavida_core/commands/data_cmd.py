@@ -37,7 +37,7 @@ def build_dataset_command(
     version: str = typer.Option("v1.0-trainval", "--version", help="v1.0-mini | v1.0-trainval"),
     output: Path = typer.Option(..., "--output", help="Dataset directory to write (DS)."),  # noqa: B008
     split: str = typer.Option("all", "--split", help="train | val | all"),
-    layout: str = typer.Option("paper", "--layout", help="Prompt layout: paper | schema_first"),
+    layout: str = typer.Option("paper", "--layout", help="Prompt layout: paper | schema_first | system"),
     views: str = typer.Option("all", "--views", help="Cameras in the prompt: all | front"),
     direct_ratio: float = typer.Option(0.0, "--direct-ratio", help="Share of direct-output samples (0..1)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the per-sample direct-output choice."),

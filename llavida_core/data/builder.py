@@ -50,7 +50,7 @@ class BuildOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    layout: Literal["paper", "schema_first"] = "paper"
+    layout: Literal["paper", "schema_first", "system"] = "paper"
     views: Literal["all", "front"] = "all"
     direct_ratio: float = Field(0.0, ge=0.0, le=1.0)  # share of direct-output samples
     seed: int = 0  # of the per-sample direct choice

@@ -9,7 +9,7 @@ Latency modes are cumulative, as in Table 5:
 ``full``        six views, paper layout, reasoning answer, no cache
 ``direct``      + direct output (the assistant turn starts with ``### Correct action:``)
 ``front_only``  + front camera only
-``kv_cache``    + the ``schema_first`` layout with its constant prefix's KV cache (computed once)
+``kv_cache``    + the ``system`` layout with its constant prefix's KV cache (computed once)
 ``compact``     + the compact answer serialisation (``### traj-cm:``) — the lever the paper lacks
 ==============  ======================================================================================
 
@@ -35,8 +35,10 @@ LATENCY_MODES = {
     "full": ("paper", "all", "full", False),
     "direct": ("paper", "all", "direct", False),
     "front_only": ("paper", "front", "direct", False),
-    "kv_cache": ("schema_first", "front", "direct", True),
-    "compact": ("schema_first", "front", "compact", True),
+    # the constant text as a system turn: ahead of the first image with every template (schema_first puts it
+    # in the user turn, which LLaVA-NeXT's template renders after the images)
+    "kv_cache": ("system", "front", "direct", True),
+    "compact": ("system", "front", "compact", True),
 }
 PAPER_TABLE5_MS = {  # the paper's Table 5 (its model on an A100), for reference beside ours
     "full": {"prefill_ms": 643, "rollout_ms": 1780, "total_ms": 2423},
@@ -127,7 +129,7 @@ def _forced_length(loaded, messages, images, answer: str, prefix: str) -> int:
 
 def latency_cases(loaded, ds, records: list[dict], mode: str, image_size=NUSCENES_SIZE) -> list[tuple]:
     """``(encoded prompt, forced output length)`` per record for a latency mode."""
-    from llavida_core.prompts import PromptOptions, user_message, views_for
+    from llavida_core.prompts import PromptOptions, prompt_messages, views_for
     from llavida_core.training.sampling import with_prefix
 
     layout, views, answer_mode, _ = LATENCY_MODES[mode]
@@ -135,7 +137,7 @@ def latency_cases(loaded, ds, records: list[dict], mode: str, image_size=NUSCENE
     prefix = MODE_PREFIX[answer_mode]
     cases = []
     for r in records:
-        messages = [user_message(r, options)]
+        messages = prompt_messages(r, options)
         images = _load_images(ds, r, views_for(options), image_size)
         n = _forced_length(loaded, messages, images, gold_answers(r, options)[answer_mode], prefix)
         enc = loaded.encode(messages, images)
