@@ -315,9 +315,8 @@ def run_backbone(name: str, args, device, dtype) -> dict:
     for views, n in (("all", 6), ("front", 1)):
         vision[views] = image_inputs(spec, config, n)
     out = {}
-    for mode, (layout, views, answer, cached) in MODES.items():
-        if args.modes and mode not in args.modes:
-            continue
+    for mode in args.modes or MODES:  # in the order given: a rerun in another order shows warm-up effects
+        layout, views, answer, cached = MODES[mode]
         kwargs, counts, wrappers = vision[views]
         messages = prompt_messages(record, PromptOptions(layout=layout, views=views))
         prefix = {"full": "", "direct": DIRECT_TRIGGER, "compact": COMPACT_HEADER}[answer]
@@ -385,7 +384,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--tiny", action="store_true", help="tiny widths/depths (CPU smoke run)")
     parser.add_argument("--depth-fraction", type=float, default=1.0,
                         help="real widths, this fraction of the layers (CPU runs at real width)")
-    parser.add_argument("--modes", type=parse_modes, default=None, help=f"subset of {','.join(MODES)}")
+    parser.add_argument("--modes", type=parse_modes, default=None, help=f"subset of {','.join(MODES)}, run in this order")
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args(argv)
 

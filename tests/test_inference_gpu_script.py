@@ -38,3 +38,15 @@ def test_cut_depth_keeps_widths_and_the_share_of_full_attention_blocks():
         assert real["text_config"]["num_hidden_layers"] > cut["text_config"]["num_hidden_layers"]  # a copy
     qwen = module.cut_depth(module.backbone_spec("qwen25vl").real_config(), "qwen25vl", 0.25)
     assert qwen["vision_config"]["fullatt_block_indexes"] == [7]  # 1 in 8 as in [7, 15, 23, 31] of 32
+
+
+def test_modes_run_in_the_given_order_and_llava_next_caches_its_system_turn(tmp_path):
+    spec = importlib.util.spec_from_file_location("gpu_latency", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    res = module.main(["--backbone", "llava_next", "--device", "cpu", "--dtype", "float32", "--tiny", "--repeats",
+                       "1", "--warmup", "0", "--lengths", "direct=2", "--modes", "kv_cache,front_only"])
+    modes = res["backbones"]["llava_next"]["modes"]
+    assert list(modes) == ["kv_cache", "front_only"]
+    # the system layout keeps the constant text ahead of LLaVA-NeXT's images (schema_first: a 5-token header)
+    assert modes["kv_cache"]["cached_prefix_tokens"] > 300 and modes["front_only"]["cached_prefix_tokens"] == 0
