@@ -13,6 +13,10 @@ Layout of ``OUT``:
   reports ``train_s``); ``OUT/runs/<name>/measure.json``: parameter count and latency of the scored model.
 * ``OUT/comparison.{json,md,png}`` / ``OUT/ablation.{json,md,png}``.
 
+An ablation whose built dataset equals an earlier run's record for record (e.g. ``no_reasoning`` when every
+answer is direct and the instruction names no reasoning) is not trained: its row repeats that run's numbers,
+marked ``same_data_as``.
+
 Resuming is the pipeline's: a complete stage is skipped, a complete measurement is reused.
 """
 
@@ -210,6 +214,35 @@ def link_shared(run_dir: Path, shared: Path, cfg: RunConfig, shared_cfg: RunConf
     return name
 
 
+def data_digest(dataset_dir: Path) -> str:
+    """What a model sees of a dataset: the image root and every record's token and conversation, per split."""
+    import hashlib
+    import json
+
+    from llavida_core.evaluation.baselines import read_records
+
+    meta = read_json(dataset_dir / "metadata.json", "dataset metadata")
+    h = hashlib.sha256(str(Path(meta.get("dataroot", "")).resolve()).encode())
+    for split in sorted(meta.get("splits", {})):
+        for r in read_records(dataset_dir, split):
+            h.update(json.dumps([split, r.get("sample_token"), r.get("conversations")], sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def built_digest(run_dir: Path, cfg: RunConfig, registry, names: list[str]) -> str | None:
+    """The digest of the run's dataset, building it first when ``build`` is among the stages."""
+    if not (run_dir / "dataset" / "COMPLETE").is_file():
+        if "build" not in names:
+            return None
+        run_one(run_dir, cfg, registry, ["build"])
+    return data_digest(run_dir / "dataset")
+
+
+def twin_row(row: dict, twin: str) -> dict:
+    """The row of a run not trained because its data equals ``twin``'s: the twin's numbers, no cost of its own."""
+    return {**row, "same_data_as": twin, "train_s": None, "train_s_by_stage": {}}
+
+
 # ---------------------------------------------------------------- one run
 def run_one(run_dir: Path, cfg: RunConfig, registry, names: list[str]) -> dict[str, str]:
     """``llavida train``'s run function, one stage at a time, timing each stage it runs."""
@@ -324,8 +357,12 @@ def baselines_of(run_dir: Path) -> dict:
 
 # ---------------------------------------------------------------- the experiment
 def run_experiment(out: Path, specs: list[RunSpec], registry, names: list[str], *,
-                   latency_samples: int = DEFAULT_LATENCY_SAMPLES, shared_cfg: RunConfig | None = None) -> dict:
-    """Run every spec in ``OUT/runs/<name>/`` (resumable); returns ``{name: row}`` in spec order."""
+                   latency_samples: int = DEFAULT_LATENCY_SAMPLES, shared_cfg: RunConfig | None = None,
+                   reuse_same_data: bool = False) -> dict:
+    """Run every spec in ``OUT/runs/<name>/`` (resumable); returns ``{name: row}`` in spec order.
+
+    ``reuse_same_data`` (ablate: the specs differ in their data only): a spec whose dataset equals an earlier
+    spec's is not trained and gets that spec's row."""
     from tqdm.auto import tqdm
 
     out = Path(out)
@@ -340,7 +377,7 @@ def run_experiment(out: Path, specs: list[RunSpec], registry, names: list[str], 
         shared = out / "data"
     for module in ("sft", "tpo", "eval_stage"):  # so the first run's train_s does not pay the imports
         importlib.import_module(f"llavida_core.training.{module}")
-    rows = {}
+    rows, digests = {}, {}
     for spec in tqdm(specs, desc="runs", unit="run", disable=None, file=sys.stderr):
         run_dir = out / "runs" / spec.name
         log(f"== {spec.name}: {run_dir}")
@@ -348,6 +385,14 @@ def run_experiment(out: Path, specs: list[RunSpec], registry, names: list[str], 
             linked = link_shared(run_dir, shared, spec.config, shared_cfg)
             if linked:
                 log(f"[{spec.name}] {linked} -> {shared / linked} (shared)")
+        digest = built_digest(run_dir, spec.config, registry, names) if reuse_same_data else None
+        twin = next((n for n, d in digests.items() if digest is not None and d == digest), None)
+        if twin is not None:
+            log(f"[{spec.name}] its dataset equals {twin}'s record for record: not trained, {twin}'s row reused")
+            rows[spec.name] = twin_row(rows[twin], twin)
+            continue
+        if digest is not None:
+            digests[spec.name] = digest
         status = run_one(run_dir, spec.config, registry, names)
         if all(v == "skipped" for v in status.values()):
             log(f"[{spec.name}] every stage complete, nothing trained")
@@ -386,28 +431,35 @@ def ablate(out, specs: list[RunSpec], full: RunConfig, registry, names: list[str
 
     out = Path(out)
     cfg = specs[0].config
-    rows = run_experiment(out, specs, registry, names, latency_samples=latency_samples, shared_cfg=full)
+    rows = run_experiment(out, specs, registry, names, latency_samples=latency_samples, shared_cfg=full,
+                          reuse_same_data=True)
     for spec in specs:
         opts = spec.config.data.options.get("ablations", {})
         rows[spec.name] = {"components": {c: bool(opts.get(c, True)) for c in COMPONENTS}, **rows[spec.name]}
     result = {"backbone": cfg.backbone, "ablations": rows, "baselines": _first_baselines(out, specs),
               "settings": settings(specs, names)}
-    notes = label_side_notes(cfg, [s.name for s in specs])
+    notes = label_side_notes(cfg, [s.name for s in specs], rows)
     for note in notes:
         log(f"note: {note}")
     write_outputs(out, "ablation", result, kind="ablate", notes=notes)
     return result
 
 
-def label_side_notes(cfg: RunConfig, ablations: list[str]) -> list[str]:
+def label_side_notes(cfg: RunConfig, ablations: list[str], rows: dict | None = None) -> list[str]:
     """With direct answers only (the test and tiny profiles), no answer has reasoning or motion to drop."""
     ratio = cfg.data.options.get("direct_ratio", 0.0)
     hit = [a for a in ablations if a in ("no_motion", "no_reasoning")]
+    notes = []
     if hit and ratio >= 1.0:
-        return [(f"data.options.direct_ratio = {ratio}: every answer is in the direct form (no <think>, no "
-                f"<prediction>), so removing them ({', '.join(hit)}) only changes the instruction text; set a lower "
-                f"direct_ratio in --config to ablate the labels.")]
-    return []
+        notes.append(f"data.options.direct_ratio = {ratio}: every answer is in the direct form (no <think>, no "
+                     f"<prediction>), so removing them ({', '.join(hit)}) only changes the instruction text; set a "
+                     f"lower direct_ratio in --config to ablate the labels.")
+    twins = {n: r["same_data_as"] for n, r in (rows or {}).items() if r.get("same_data_as")}
+    if twins:
+        listed = ", ".join(f"{n} = {t}" for n, t in twins.items())
+        notes.append(f"{listed}: the same dataset record for record (nothing of it to remove with these options), "
+                     "so not trained; the row repeats the other run's numbers.")
+    return notes
 
 
 def _first_baselines(out: Path, specs: list[RunSpec]) -> dict:

@@ -101,8 +101,8 @@ def ablation_markdown(result: dict, notes: list[str] = ()) -> str:
     titles = [COMPONENT_TITLES[c] for c in COMPONENTS]
     head = ["Ablation", *titles, "stage", "scored", *metric_headers(), "parameters", "train (s)",
             "latency (ms)"]
-    body = [[name, *_marks(r), STAGE_TITLES[r["stage"]], _scored(r), *metric_cells(r), *_costs(r)]
-            for name, r in rows.items()]
+    body = [[name + (f" (= {r['same_data_as']})" if r.get("same_data_as") else ""), *_marks(r),
+             STAGE_TITLES[r["stage"]], _scored(r), *metric_cells(r), *_costs(r)] for name, r in rows.items()]
     body += [[f"*{k}* (baseline)", *["—"] * len(COMPONENTS), "—", "—", *metric_cells(b), "—", "—", "—"]
              for k, b in base.items()]
     lines = [f"# Dataset ablations (paper Table 2), backbone `{result['backbone']}`", "",

@@ -53,9 +53,13 @@ def compared(tmp_path_factory):
 @pytest.fixture(scope="module")
 def ablated(tmp_path_factory):
     out = tmp_path_factory.mktemp("ablate") / "exp"
+    # the brief instruction names no reasoning, and the test profile's answers are all direct: no_reasoning's
+    # dataset is then full's, record for record
+    brief = out.parent / "brief.yaml"
+    brief.write_text("data:\n  options:\n    instruction: brief\n")
     try:
-        main(["ablate", "--backbone", "qwen25vl", "--preset", "test", "--ablations", "no_ego,full",
-              "--stages", "build,sft,eval", "--output", str(out), "--latency-samples", "1"])
+        main(["ablate", "--backbone", "qwen25vl", "--preset", "test", "--ablations", "no_ego,full,no_reasoning",
+              "--stages", "build,sft,eval", "--output", str(out), "--latency-samples", "1", "--config", str(brief)])
     except SystemExit as exc:
         assert exc.code in (0, None)
     return out
@@ -148,7 +152,7 @@ def _user_text(dataset: Path) -> str:
 def test_ablate_runs_each_ablation_on_its_own_dataset(ablated):
     result = json.loads((ablated / "ablation.json").read_text())
     assert result["backbone"] == "qwen25vl"
-    assert list(result["ablations"]) == ["full", "no_ego"]  # Table 2's order, whatever the order given
+    assert list(result["ablations"]) == ["full", "no_ego", "no_reasoning"]  # Table 2's order, whatever given
     full, no_ego = result["ablations"]["full"], result["ablations"]["no_ego"]
     assert full["components"] == dict.fromkeys(COMPONENTS, True)
     assert no_ego["components"] == {**dict.fromkeys(COMPONENTS, True), "ego": False}
@@ -160,8 +164,8 @@ def test_ablate_runs_each_ablation_on_its_own_dataset(ablated):
     assert meta["options"]["ablations"]["ego"] is False
     assert "state information of the ego-vehicle" in _user_text(ablated / "runs" / "full" / "dataset")
     assert "state information of the ego-vehicle" not in _user_text(ablated / "runs" / "no_ego" / "dataset")
-    for name, row in result["ablations"].items():
-        run = ablated / "runs" / name
+    for name in ("full", "no_ego"):
+        row, run = result["ablations"][name], ablated / "runs" / name
         assert not (run / "tpo").exists() and not (run / "pairs").exists()
         report = json.loads((run / "eval" / "report.json").read_text())
         assert row["stage"] == "sft" and row["stp3"] == report["stages"]["sft"]["stp3"]  # no TPO: SFT's numbers
@@ -172,6 +176,24 @@ def test_ablate_runs_each_ablation_on_its_own_dataset(ablated):
     assert rows["no_ego"][1:6] == ["✗", "✓", "✓", "✓", "✓"] and rows["no_ego"][6] == "SFT"
     assert rows["full"][1:6] == ["✓"] * 5
     assert (ablated / "ablation.png").is_file()
+
+
+@pytest.mark.slow
+def test_an_ablation_with_the_same_data_as_full_is_not_trained(ablated):
+    from llavida_core.experiments import data_digest
+
+    result = json.loads((ablated / "ablation.json").read_text())
+    full, twin = result["ablations"]["full"], result["ablations"]["no_reasoning"]
+    run = ablated / "runs" / "no_reasoning"
+    assert data_digest(run / "dataset") == data_digest(ablated / "runs" / "full" / "dataset")
+    assert data_digest(run / "dataset") != data_digest(ablated / "runs" / "no_ego" / "dataset")
+    assert not (run / "sft").exists() and not (run / "eval").exists()  # built, compared, not trained
+    assert twin["same_data_as"] == "full" and twin["components"]["reasoning"] is False
+    assert twin["stp3"] == full["stp3"] and twin["uniad"] == full["uniad"] and twin["train_s"] is None
+    md = (ablated / "ablation.md").read_text()
+    _, rows = _table(md, "Ablation")
+    assert rows["no_reasoning (= full)"][1:6] == ["✓", "✓", "✓", "✗", "✓"]
+    assert "no_reasoning = full: the same dataset record for record" in md
 
 
 # ---------------------------------------------------------------- tables and parsing (fast)
