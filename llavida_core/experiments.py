@@ -448,13 +448,13 @@ def ablate(out, specs: list[RunSpec], full: RunConfig, registry, names: list[str
 def label_side_notes(cfg: RunConfig, ablations: list[str], rows: dict | None = None) -> list[str]:
     """With direct answers only (the test and tiny profiles), no answer has reasoning or motion to drop."""
     ratio = cfg.data.options.get("direct_ratio", 0.0)
-    hit = [a for a in ablations if a in ("no_motion", "no_reasoning")]
+    twins = {n: r["same_data_as"] for n, r in (rows or {}).items() if r.get("same_data_as")}
+    hit = [a for a in ablations if a in ("no_motion", "no_reasoning") and a not in twins]
     notes = []
     if hit and ratio >= 1.0:
         notes.append(f"data.options.direct_ratio = {ratio}: every answer is in the direct form (no <think>, no "
                      f"<prediction>), so removing them ({', '.join(hit)}) only changes the instruction text; set a "
                      f"lower direct_ratio in --config to ablate the labels.")
-    twins = {n: r["same_data_as"] for n, r in (rows or {}).items() if r.get("same_data_as")}
     if twins:
         listed = ", ".join(f"{n} = {t}" for n, t in twins.items())
         notes.append(f"{listed}: the same dataset record for record (nothing of it to remove with these options), "

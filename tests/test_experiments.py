@@ -194,6 +194,7 @@ def test_an_ablation_with_the_same_data_as_full_is_not_trained(ablated):
     _, rows = _table(md, "Ablation")
     assert rows["no_reasoning (= full)"][1:6] == ["✓", "✓", "✓", "✗", "✓"]
     assert "no_reasoning = full: the same dataset record for record" in md
+    assert "only changes the instruction text" not in md  # that note is for trained direct-only ablations
 
 
 # ---------------------------------------------------------------- tables and parsing (fast)
