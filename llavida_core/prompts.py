@@ -17,8 +17,8 @@ Options (recorded in DS/metadata.json and checked at training / prediction):
   ``cm_steps`` (the same history as centimetre steps per 0.5 s, oldest first, written like the compact
   answer's steps, so constant velocity is "repeat the last step"; pairs with ``answer_format: compact``).
 * ``instruction``: ``paper`` (appendix B's task, action pool and coordinate text) or the opt-in ``brief`` (a
-  one-sentence task naming the answer's own grammar and the sign convention: ~50 instead of ~430 tokens of
-  constant text with the tiny tokenizer, which is most of a front-view prompt).
+  one-sentence task naming the answer's own grammar and the sign convention: 75 instead of 365 constant
+  tokens with the tiny Qwen tokenizer, which were most of a front-view prompt).
 * ``ablations``: input side ``ego`` / ``objects``; label side ``motion`` (the ``<prediction>`` object
   forecasts), ``reasoning`` (``<think>``), ``meta_action`` (the action list). Each removes its part from both
   the instruction and the answer. ``object_history`` adds each object's 2 s history to the perception string.
