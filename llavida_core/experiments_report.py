@@ -117,6 +117,13 @@ def ablation_markdown(result: dict, notes: list[str] = ()) -> str:
     return "\n".join(lines)
 
 
+def _tick(name: str, rows: dict[str, dict]) -> str:
+    if name not in rows:
+        return f"{name}\n(baseline)"
+    twin = rows[name].get("same_data_as")
+    return f"{name}\n(= {twin})" if twin else name
+
+
 def plot_averages(rows: dict[str, dict], baselines: dict[str, dict], path: Path, title: str) -> None:
     """Grouped bars: 3 s average L2 and collision per row, ST-P3 and UniAD; unscored rows say so."""
     plt = _pyplot()
@@ -133,7 +140,7 @@ def plot_averages(rows: dict[str, dict], baselines: dict[str, dict], path: Path,
         for i, n in enumerate(names):
             if all(_avg(data[n], p, metric) is None for p in PROTOCOLS):
                 ax.text(i, 0, "unscored", ha="center", va="bottom", rotation=90, fontsize=8, color="grey")
-        ax.set_xticks(x, [n if n in rows else f"{n}\n(baseline)" for n in names], fontsize=8, rotation=20)
+        ax.set_xticks(x, [_tick(n, rows) for n in names], fontsize=8, rotation=20)
         ax.set_xlim(-0.6, len(names) - 0.4)
         ax.set_ylabel(label)
         ax.set_ylim(bottom=0)

@@ -293,3 +293,12 @@ def test_commands_are_registered(capsys):
         main(["--help"])
     out = capsys.readouterr().out
     assert "compare" in out and "ablate" in out
+
+
+def test_plot_ticks_name_baselines_and_reused_rows():
+    from llavida_core.experiments_report import _tick
+
+    rows = {"full": {}, "no_reasoning": {"same_data_as": "full"}}
+    assert _tick("full", rows) == "full"
+    assert _tick("no_reasoning", rows) == "no_reasoning\n(= full)"
+    assert _tick("constant-velocity", rows) == "constant-velocity\n(baseline)"
