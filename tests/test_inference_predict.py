@@ -31,8 +31,21 @@ def tokens(ds, n=2) -> list[str]:
     return [r["sample_token"] for r in load_dataset(ds).records("val")[:n]]
 
 
-def predict(ds, out, *extra) -> list[dict]:
-    argv = ["predict", "--backbone", "qwen25vl", "--preset", "test", "--dataset", str(ds), "--split", "val",
+@pytest.fixture(scope="module")
+def system_ds(tmp_path_factory):
+    """The same scenes with the ``system`` layout and the front view."""
+    from llavida_core.data.builder import BuildOptions, build_dataset
+    from llavida_core.data.synth import synthesize
+
+    tmp = tmp_path_factory.mktemp("predict-system")
+    synthesize(tmp / "nus", scenes=2, seed=0, image_size=(160, 90))
+    build_dataset(tmp / "nus", "v1.0-mini", tmp / "DS", options=BuildOptions(layout="system", views="front"),
+                  progress=False)
+    return tmp / "DS"
+
+
+def predict(ds, out, *extra, backbone="qwen25vl") -> list[dict]:
+    argv = ["predict", "--backbone", backbone, "--preset", "test", "--dataset", str(ds), "--split", "val",
             "--tokens", ",".join(tokens(ds)), "--max-new-tokens", "6", "--device", "cpu", "--output", str(out),
             *extra]
     assert run_cli(argv) == 0
@@ -60,6 +73,15 @@ def test_kv_cache_and_batching_do_not_change_answers_float64(ds, tmp_path):
     texts = [r["text"] for r in base]
     assert [r["text"] for r in nocache] == texts == [r["text"] for r in batched]
     assert batched[0]["prefill_ms"] == batched[1]["prefill_ms"]  # a batch's time, divided evenly
+
+
+def test_system_layout_predicts_the_same_with_and_without_the_cache_on_llava_next(system_ds, tmp_path):
+    run = {"backbone": "llava_next"}
+    base = predict(system_ds, tmp_path / "c.jsonl", "--dtype", "float64", "--kv-cache", **run)
+    nocache = predict(system_ds, tmp_path / "n.jsonl", "--dtype", "float64", "--no-kv-cache", **run)
+    batched = predict(system_ds, tmp_path / "b.jsonl", "--dtype", "float64", "--batch-size", "2", **run)
+    assert [r["text"] for r in nocache] == [r["text"] for r in base] == [r["text"] for r in batched]
+    assert all(r["output_tokens"] >= 1 for r in base)
 
 
 def test_no_timings_reruns_are_byte_identical(ds, tmp_path):
