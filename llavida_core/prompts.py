@@ -229,19 +229,14 @@ def sample_text(record: dict, options: PromptOptions) -> str:
 def user_message(record: dict, options: PromptOptions) -> dict:
     """The user turn in the generic message format; image items carry ``view``."""
     images = [{"type": "image", "view": v} for v in views_for(options)]
-    camera = camera_sentence(options)
     if options.layout == "paper":
-        text = camera + sample_text(record, options) + instruction_text(options)
-        content = images + [{"type": "text", "text": text}]
-    elif options.layout == "system":  # the constant text is the system turn (prompt_messages)
-        per_sample = sample_text(record, options).rstrip()
-        content = images + ([{"type": "text", "text": per_sample}] if per_sample else [])
-    else:
-        content = [{"type": "text", "text": camera + instruction_text(options)}] + images
-        per_sample = sample_text(record, options).rstrip()
-        if per_sample:
-            content.append({"type": "text", "text": per_sample})
-    return {"role": "user", "content": content}
+        text = camera_sentence(options) + sample_text(record, options) + instruction_text(options)
+        return {"role": "user", "content": images + [{"type": "text", "text": text}]}
+    per_sample = sample_text(record, options).rstrip()
+    tail = [{"type": "text", "text": per_sample}] if per_sample else []
+    if options.layout == "system":  # the constant text is the system turn (prompt_messages)
+        return {"role": "user", "content": images + tail}
+    return {"role": "user", "content": [{"type": "text", "text": constant_prefix(options)}] + images + tail}
 
 
 def constant_prefix(options: PromptOptions) -> str:
