@@ -1,15 +1,16 @@
 # The demo recipe profile (what `llavida train --preset tiny` uses), as a file to copy and edit.
 # tests/test_training_config.py keeps it equal to the built-in profile (llavida_core/config.py);
 # regenerate with: python -c "from llavida_core.config import export_profile; print(export_profile('demo'), end='')"
-# Sized for 2 CPU cores: few synthetic scenes, the front view, schema_first, direct compact answers, the ego
-# history as cm steps, the brief instruction, at most 3 objects in the prompt, an lr that lets a randomly
-# initialised model learn, small K and tau, token caps.
+# Sized for 2 CPU cores: 60 synthetic scenes, the front view, schema_first, direct cm_fixed answers with the
+# ego history and velocity in the same fixed-width cm steps, the brief instruction, at most 2 objects in the
+# prompt, batch 4 x 1600 steps at an lr that lets a randomly initialised model learn, TPO on parsed pairs with
+# an SFT term, token caps.
 # The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
 profile: demo
 data:
   version: v1.0-trainval
   synthetic:
-    scenes: 40
+    scenes: 60
     density: 6
     image_size:
     - 112
@@ -18,9 +19,9 @@ data:
     layout: schema_first
     views: front
     direct_ratio: 1.0
-    max_objects: 3
-    answer_format: compact
-    history_format: cm_steps
+    max_objects: 2
+    answer_format: cm_fixed
+    history_format: cm_fixed
     instruction: brief
 sft:
   lr_llm: 0.002
@@ -29,12 +30,12 @@ sft:
   lr_scheduler: cosine
   warmup_ratio: 0.03
   epochs: 50
-  max_steps: 800
-  per_device_batch: 2
-  global_batch: 2
-  save_steps: 400
+  max_steps: 1600
+  per_device_batch: 4
+  global_batch: 4
+  save_steps: 800
   save_total_limit: 2
-  logging_steps: 25
+  logging_steps: 50
   select: val_l2
   select_max_samples: 32
 tpo:
@@ -43,15 +44,18 @@ tpo:
   epochs: 1
   per_device_batch: 2
   global_batch: 4
-  k: 4
-  temperature: 1.0
-  max_new_tokens: 80
+  k: 8
+  temperature: 0.7
+  max_new_tokens: 100
   sample_batch: 8
   max_prompts: 96
+  unparsed: skip
+  min_gap_m: 0.2
+  rpo_alpha: 1.0
   save_steps: 50
   logging_steps: 5
 eval:
-  max_new_tokens: 80
+  max_new_tokens: 100
   batch_size: 16
   direct_prefill: false
   max_samples: 120

@@ -62,22 +62,53 @@ def format_cm_steps(steps_cm) -> str:
     return ";".join(out)
 
 
+def format_fixed_steps(steps_cm) -> str:
+    """``+dx,+dy;...`` of integer cm steps with a sign and at least 3 digits each: every step has the same width, so a copy of a step sits a fixed number of tokens after its source (``answer_format: cm_fixed``)."""
+    out = []
+    for dx, dy in np.asarray(steps_cm, dtype=np.int64).reshape(-1, 2):
+        out.append(f"{'-' if dx < 0 else '+'}{abs(int(dx)):03d},{'-' if dy < 0 else '+'}{abs(int(dy)):03d}")
+    return ";".join(out)
+
+
+def _cm_steps(trajectory) -> np.ndarray:
+    cm = np.rint(np.asarray(trajectory, dtype=np.float64).reshape(-1, 2) * 100).astype(np.int64)
+    return np.diff(np.vstack([[0, 0], cm]), axis=0)
+
+
+def _codes(meta_actions) -> str:
+    return ",".join(LATERAL_CODES[lat] + LONGITUDINAL_CODES[lon] for lat, lon in meta_actions)
+
+
+def format_cm_fixed(trajectory, meta_actions) -> str:
+    """``### traj-cm:+000,+483;...;SM,SM,VLD``: the six fixed-width steps first, the action codes last.
+
+    Steps first put the answer's first step right after the prompt's last history step (``history_format:
+    cm_fixed``), a fixed distance a small model learns to copy from. ``meta_actions`` None drops the codes.
+    """
+    # No space after the header: byte-level BPEs merge " -" into one token but not " +", which would move
+    # the first step by a token whenever its sign changes.
+    steps = format_fixed_steps(_cm_steps(trajectory))
+    return f"{COMPACT_HEADER}{steps}" + ("" if meta_actions is None else f";{_codes(meta_actions)}")
+
+
 def format_compact(trajectory, meta_actions) -> str:
     """``### traj-cm: SM,SM,VLD;-5,483;...``: ~34 LLaMA-3 / ~49 Qwen tokens instead of ~101 / ~116.
 
     ``meta_actions`` None (the meta-action ablation) writes the six steps alone: ``### traj-cm: -5,483;...``.
     """
-    cm = np.rint(np.asarray(trajectory, dtype=np.float64).reshape(-1, 2) * 100).astype(np.int64)
-    steps = format_cm_steps(np.diff(np.vstack([[0, 0], cm]), axis=0))
+    steps = format_cm_steps(_cm_steps(trajectory))
     if meta_actions is None:
         return f"{COMPACT_HEADER} {steps}"
-    codes = ",".join(LATERAL_CODES[lat] + LONGITUDINAL_CODES[lon] for lat, lon in meta_actions)
-    return f"{COMPACT_HEADER} {codes};{steps}"
+    return f"{COMPACT_HEADER} {_codes(meta_actions)};{steps}"
 
 
 def format_answer(trajectory, meta_actions, *, prediction: str | None = None, reasoning: str | None = None,
-                  direct: bool = False, compact: bool = False) -> str:
-    if compact:
+                  direct: bool = False, compact: bool | str = False) -> str:
+    """``compact``: False (canonical), True or ``"compact"`` (codes then steps), ``"cm_fixed"`` (fixed-width
+    steps then codes)."""
+    if compact == "cm_fixed":
+        tail = format_cm_fixed(trajectory, meta_actions)
+    elif compact:
         tail = format_compact(trajectory, meta_actions)
     else:
         tail = f"{ACTION_HEADER} {format_actions(meta_actions)}\n\n{TRAJECTORY_HEADER} {format_trajectory(trajectory)}"
@@ -111,11 +142,11 @@ def answer_spans(text: str) -> list[tuple[int, int, int]]:
             spans.append((m.start(1), m.end(1), span_id))
     at = text.find(COMPACT_HEADER)
     if at >= 0:
-        m = re.compile(r"\s*(?:([A-Z,]+);)?([-0-9,;]*)").match(text, at + len(COMPACT_HEADER))
-        if m and m.group(1):
-            spans.append((m.start(1), m.end(1), SPAN_META))
-        if m and m.group(2):
-            spans.append((m.start(2), m.end(2), SPAN_TRAJECTORY))
+        m = re.compile(r"\s*(?:([A-Z,]+);)?([-+0-9,;]*?)(?:;([A-Z,]+))?(?![-+0-9,;A-Z])").match(
+            text, at + len(COMPACT_HEADER))
+        for group, span_id in ((1, SPAN_META), (2, SPAN_TRAJECTORY), (3, SPAN_META)):
+            if m and m.group(group):
+                spans.append((m.start(group), m.end(group), span_id))
     return sorted(spans)
 
 
@@ -207,21 +238,37 @@ def _parse_actions(text: str) -> list[tuple[str, str]] | None:
 _LAT_FROM_CODE = {v: k for k, v in LATERAL_CODES.items()}
 _LON_FROM_CODE = {v: k for k, v in LONGITUDINAL_CODES.items()}
 # three action codes (absent under the meta-action ablation), then six cm steps
+_CODE = r"([A-Z]{1,2}[RBDMA])"
 _COMPACT_RE = re.compile(r"\s*(?:([A-Z]{1,2}[RBDMA]),([A-Z]{1,2}[RBDMA]),([A-Z]{1,2}[RBDMA]);)?"
                          r"((?:-?\d{1,6},-?\d{1,6};){5}-?\d{1,6},-?\d{1,6})(?![\d,;])")
 
 
+# answer_format cm_fixed: six signed fixed-width steps, then (unless ablated) the three codes
+_CM_FIXED_RE = re.compile(r"\s*((?:[-+]\d{3,6},[-+]\d{3,6};){5}[-+]\d{3,6},[-+]\d{3,6})"
+                          rf"(?:;{_CODE},{_CODE},{_CODE})?(?![\d,;A-Z])")
+
+
+def _actions_from_codes(codes) -> list[tuple[str, str]] | None:
+    if codes[0] is None:  # the codes are absent under the meta-action ablation
+        return None
+    pairs = [(_LAT_FROM_CODE.get(c[:-1]), _LON_FROM_CODE.get(c[-1])) for c in codes]
+    return None if any(None in p for p in pairs) else pairs
+
+
+def _trajectory_from_steps(steps: str) -> np.ndarray:
+    deltas = np.array([[int(v) for v in pair.split(",")] for pair in steps.split(";")], dtype=np.int64)
+    return np.cumsum(deltas, axis=0) / 100.0
+
+
 def _parse_compact(text: str) -> ParsedAnswer:
-    at = text.find(COMPACT_HEADER)
-    m = _COMPACT_RE.match(text, at + len(COMPACT_HEADER))
+    at = text.find(COMPACT_HEADER) + len(COMPACT_HEADER)
+    m = _CM_FIXED_RE.match(text, at)
+    if m:
+        return ParsedAnswer(_trajectory_from_steps(m.group(1)), _actions_from_codes(m.groups()[1:]), None, "cm_fixed")
+    m = _COMPACT_RE.match(text, at)
     if not m:
         return ParsedAnswer(None, None, "compact answer does not hold 3 action codes and 6 waypoints", "compact")
-    actions = None
-    if m.group(1) is not None:  # the codes are absent under the meta-action ablation
-        pairs = [(_LAT_FROM_CODE.get(c[:-1]), _LON_FROM_CODE.get(c[-1])) for c in m.groups()[:3]]
-        actions = None if any(None in p for p in pairs) else pairs
-    deltas = np.array([[int(v) for v in pair.split(",")] for pair in m.group(4).split(";")], dtype=np.int64)
-    return ParsedAnswer(np.cumsum(deltas, axis=0) / 100.0, actions, None, "compact")
+    return ParsedAnswer(_trajectory_from_steps(m.group(4)), _actions_from_codes(m.groups()[:3]), None, "compact")
 
 
 def parse_answer(text: str) -> ParsedAnswer:

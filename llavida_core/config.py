@@ -97,6 +97,11 @@ class TPOConfig(TrainCommon):
     # "worst": an unparseable sample ranks worst and can be y- (issue / paper reading);
     # "skip": unparseable samples never enter a pair (a named variant, not the default).
     unparsed: Literal["worst", "skip"] = "worst"
+    # Opt-in pair filter (not the paper's): a prompt whose y- is within this many metres of d of its y+ gives
+    # no pair (drop reason "small_gap"); an unparsed y- counts as infinitely far. None = the paper's ranking.
+    min_gap_m: float | None = Field(None, ge=0)
+    # Opt-in SFT term on y+ (trl's rpo_alpha): loss = DPO + rpo_alpha * mean NLL per token of y+. 0 = the paper.
+    rpo_alpha: float = Field(0.0, ge=0)
     max_prompts: int | None = Field(None, ge=1)  # cap on training prompts sampled; None = all
     # Word truncation applied to answers in training (the official code cut at 90); None = none.
     # Each pair is checked that its chosen trajectory survives it.
@@ -150,33 +155,34 @@ class RunConfig(_Strict):
 # A profile is a partial config merged over the paper's defaults. The paper's values stay the defaults.
 PROFILES: dict[str, dict] = {
     "paper": {},
-    # The README's main job on 2 CPU cores (<= 10 min with build and eval): few synthetic scenes, the front
-    # view, schema_first, direct compact answers, the ego history as cm steps (the answer's own notation; with
-    # it 310 of 360 val answers parse over three seeds, against 220 before: docs/benchmarks.md "Recipe"), the
-    # brief instruction (75 instead of 365 constant tokens: SFT steps ~1.6x faster), an lr that lets a
-    # random-initialised model learn, small K and tau.
+    # The README's main job on 2 CPU cores (<= 10 min with build and eval): the front view, schema_first,
+    # direct cm_fixed answers after an ego state ending with the history and velocity in the same fixed-width
+    # steps (constant velocity becomes a copy at a fixed distance: what made the tiny model plan), the brief
+    # instruction (75 instead of 365 constant tokens), batch 4 x 1600 steps (samples seen decide it on 2
+    # cores: docs/benchmarks.md "Recipe"), an lr that lets a random-initialised model learn.
     "demo": {
         "data": {
             # v1.0-trainval: the mini split has only 10 scene names; 10 scenes (272 train samples) overfit.
             "version": "v1.0-trainval",
-            "synthetic": {"scenes": 40, "density": 6, "image_size": [112, 63]},
-            "options": {"layout": "schema_first", "views": "front", "direct_ratio": 1.0, "max_objects": 3,
-                        "answer_format": "compact", "history_format": "cm_steps", "instruction": "brief"},
+            "synthetic": {"scenes": 60, "density": 6, "image_size": [112, 63]},
+            "options": {"layout": "schema_first", "views": "front", "direct_ratio": 1.0, "max_objects": 2,
+                        "answer_format": "cm_fixed", "history_format": "cm_fixed", "instruction": "brief"},
         },
         "sft": {
             "lr_llm": 2e-3, "lr_vision": 2e-3, "lr_projector": 2e-3, "lr_scheduler": "cosine",
-            "warmup_ratio": 0.03, "epochs": 50, "max_steps": 800, "per_device_batch": 2, "global_batch": 2,
-            "save_steps": 400, "save_total_limit": 2, "logging_steps": 25, "select": "val_l2",
+            "warmup_ratio": 0.03, "epochs": 50, "max_steps": 1600, "per_device_batch": 4, "global_batch": 4,
+            "save_steps": 800, "save_total_limit": 2, "logging_steps": 50, "select": "val_l2",
             "select_max_samples": 32,
         },
         "tpo": {
-            # lr 1e-4 on 96 prompts: TPO lifts the val parse rate over 80 % on all three seeds measured
-            # (docs/benchmarks.md "Recipe"); 1e-5 on 48 prompts changed almost nothing.
+            # Pairs of two parsed answers at least 0.2 m of d apart (unparsed: skip, min_gap_m), best of K = 8
+            # at tau 0.7, and the SFT term on y+ (rpo_alpha): the paper's pairs (unparsed y-, tau 1.0) made the
+            # tiny planner worse (docs/benchmarks.md "Recipe").
             "lr_llm": 1e-4, "lr_projector": 1e-4, "epochs": 1, "per_device_batch": 2, "global_batch": 4,
-            "k": 4, "temperature": 1.0, "max_new_tokens": 80, "sample_batch": 8, "max_prompts": 96,
-            "save_steps": 50, "logging_steps": 5,
+            "k": 8, "temperature": 0.7, "max_new_tokens": 100, "sample_batch": 8, "max_prompts": 96,
+            "unparsed": "skip", "min_gap_m": 0.2, "rpo_alpha": 1.0, "save_steps": 50, "logging_steps": 5,
         },
-        "eval": {"max_new_tokens": 80, "batch_size": 16, "direct_prefill": False, "max_samples": 120},
+        "eval": {"max_new_tokens": 100, "batch_size": 16, "direct_prefill": False, "max_samples": 120},
     },
     # The test suite's end-to-end run (< 2 minutes): two scenes, a handful of steps.
     "test": {
@@ -276,9 +282,10 @@ PROFILE_HEADER = """\
 # The demo recipe profile (what `llavida train --preset tiny` uses), as a file to copy and edit.
 # tests/test_training_config.py keeps it equal to the built-in profile (llavida_core/config.py);
 # regenerate with: python -c "from llavida_core.config import export_profile; print(export_profile('demo'), end='')"
-# Sized for 2 CPU cores: few synthetic scenes, the front view, schema_first, direct compact answers, the ego
-# history as cm steps, the brief instruction, at most 3 objects in the prompt, an lr that lets a randomly
-# initialised model learn, small K and tau, token caps.
+# Sized for 2 CPU cores: 60 synthetic scenes, the front view, schema_first, direct cm_fixed answers with the
+# ego history and velocity in the same fixed-width cm steps, the brief instruction, at most 2 objects in the
+# prompt, batch 4 x 1600 steps at an lr that lets a randomly initialised model learn, TPO on parsed pairs with
+# an SFT term, token caps.
 # The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
 """
 

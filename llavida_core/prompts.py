@@ -16,6 +16,12 @@ Options (recorded in DS/metadata.json and checked at training / prediction):
 * ``history_format``: ``waypoints`` (the paper's 2 s history as BEV waypoints in metres) or the opt-in
   ``cm_steps`` (the same history as centimetre steps per 0.5 s, oldest first, written like the compact
   answer's steps, so constant velocity is "repeat the last step"; pairs with ``answer_format: compact``).
+* ``answer_format: cm_fixed`` / ``history_format: cm_fixed`` (opt-in, used together): the steps written with
+  a sign and a fixed width (``+000,+453``), the answer's steps before its action codes, and the ego state
+  written last in the user turn (after the objects), ending with its history and its velocity as one such
+  step (``velocity in cm per 0.5 s:+000,+453``): the answer's first step then sits a fixed number of tokens
+  after it, and constant velocity is a copy at a fixed distance, which a small model learns far sooner than
+  a copy from a varying position (there is no space before a sign, since BPEs merge " -" but not " +").
 * ``instruction``: ``paper`` (appendix B's task, action pool and coordinate text) or the opt-in ``brief`` (a
   one-sentence task naming the answer's own grammar and the sign convention: 75 instead of 365 constant
   tokens with the tiny Qwen tokenizer, which were most of a front-view prompt).
@@ -38,11 +44,17 @@ from llavida_core.answer import (
     format_actions,
     format_answer,
     format_cm_steps,
+    format_fixed_steps,
     format_trajectory,
 )
 
 CAMERA_ORDER = ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
 MISSION_TEXT = {"LEFT": "turn left", "RIGHT": "turn right", "FORWARD": "go straight"}
+
+
+# Opt-in forms (never the defaults); BuildOptions uses the same types.
+AnswerFormat = Literal["canonical", "compact", "cm_fixed"]
+HistoryFormat = Literal["waypoints", "cm_steps", "cm_fixed"]
 
 
 class Ablations(BaseModel):
@@ -65,9 +77,9 @@ class PromptOptions(BaseModel):
     object_history: bool = False
     # "compact" is the opt-in one-line answer (answer.format_compact: ~49 instead of ~116 Qwen tokens for the
     # action list + trajectory); never the default. It carries the action codes unless meta_action is ablated.
-    answer_format: Literal["canonical", "compact"] = "canonical"
+    answer_format: AnswerFormat = "canonical"
     # "cm_steps" is the opt-in history written as the compact answer's cm steps; never the default.
-    history_format: Literal["waypoints", "cm_steps"] = "waypoints"
+    history_format: HistoryFormat = "waypoints"
     # "brief" is the opt-in short task text that names the answer's own grammar; never the default.
     instruction: Literal["paper", "brief"] = "paper"
 
@@ -113,11 +125,13 @@ def views_for(options: PromptOptions) -> tuple[str, ...]:
 BRIEF_CAMERA = {"all": "Six camera images: rear, rear-left, rear-right, front, front-left, front-right. ",
                 "front": "One front camera image. "}
 BRIEF_TASK = {
+    "cm_fixed": "<task> Plan 3 s: ### traj-cm: 6 steps +dx,+dy in cm per 0.5 s; {codes}</task> ",
     "compact": "<task> Plan 3 s: ### traj-cm: {codes}6 steps dx,dy in cm per 0.5 s. </task> ",
     "canonical": ("<task> Plan 3 s. {reason}Answer {codes}### 3-second trajectory: "
                   "[(x1,y1), ..., (x6,y6)] in metres, one per 0.5 s. </task> "),
 }
-BRIEF_CODES = {"compact": "3 action codes, one per second; ", "canonical": "### Correct action: 3 [LAT, LON] pairs, "}
+BRIEF_CODES = {"compact": "3 action codes, one per second; ", "cm_fixed": "3 action codes, one per second. ",
+               "canonical": "### Correct action: 3 [LAT, LON] pairs, "}
 BRIEF_COORDINATES = "x right, y forward, you at (0,0)."
 
 
@@ -157,7 +171,7 @@ def _valid_points(points, mask) -> list:
     return [p for p, keep in zip(points, m) if keep > 0]
 
 
-def history_cm_steps(points, mask) -> str:
+def history_cm_steps(points, mask, fixed: bool = False) -> str:
     """The 2 s history as cm steps ``dx,dy;...`` (oldest first, the last one ends at the ego, (0, 0)).
 
     Positions are rounded to cm before differencing, like ``answer.format_compact``. A step is written only
@@ -167,12 +181,21 @@ def history_cm_steps(points, mask) -> str:
     cm = np.rint(np.vstack([np.asarray(points, dtype=np.float64).reshape(-1, 2), [[0.0, 0.0]]]) * 100)
     valid = np.append(m > 0, True)
     steps = [cm[i + 1] - cm[i] for i in range(len(cm) - 1) if valid[i] and valid[i + 1]]
-    return format_cm_steps(steps) if steps else "none"
+    if not steps:
+        return "none"
+    return format_fixed_steps(steps) if fixed else format_cm_steps(steps)
 
 
 def ego_text(record: dict, history_format: str = "waypoints") -> str:
     """Speed, acceleration, yaw rate, 2 s history (waypoints or cm steps), mission goal; two decimals."""
     ego = record["ego"]
+    if history_format == "cm_fixed":  # the answer's own notation, last, so a copy sits at a fixed distance
+        hist = history_cm_steps(record["ego_history"], record["ego_history_mask"], fixed=True)
+        velocity = format_fixed_steps([[0, round(float(ego["speed_mps"]) * 50)]])  # cm per 0.5 s along +y
+        return (f"speed {_f(ego['speed_mps'])} m/s, acceleration {_f(ego['acceleration_mps2'])} m/s^2, "
+                f"yaw rate {_f(ego['yaw_rate_radps'])} rad/s, "
+                f"mission goal: {MISSION_TEXT.get(ego['mission_goal'], ego['mission_goal'])}, "
+                f"2-second history in cm steps per 0.5 s {hist}, velocity in cm per 0.5 s:{velocity}")
     if history_format == "cm_steps":
         hist_s = "2-second history in cm steps per 0.5 s " + history_cm_steps(record["ego_history"],
                                                                             record["ego_history_mask"])
@@ -216,13 +239,11 @@ def prediction_text(objects: list[dict]) -> str:
 
 def sample_text(record: dict, options: PromptOptions) -> str:
     ab = options.ablations
-    out = ""
-    if ab.ego:
-        out += f"The current state information of the ego-vehicle is: {ego_text(record, options.history_format)}. "
-    if ab.objects:
-        out += ("The current perceived notable objects are listed here: "
-                f"{perception_text(record['objects'], options.object_history)}. ")
-    return out
+    ego = (f"The current state information of the ego-vehicle is: {ego_text(record, options.history_format)}. "
+           if ab.ego else "")
+    objects = ("The current perceived notable objects are listed here: "
+               f"{perception_text(record['objects'], options.object_history)}. " if ab.objects else "")
+    return objects + ego if options.history_format == "cm_fixed" else ego + objects
 
 
 # ---------------------------------------------------------------- messages
@@ -257,7 +278,7 @@ def answer_text(record: dict, options: PromptOptions, direct: bool | None = None
     direct = record.get("direct", False) if direct is None else direct
     ab = options.ablations
     reasoning = record.get("reasoning") or {}
-    compact = options.answer_format == "compact"
+    compact = {"canonical": False, "compact": True, "cm_fixed": "cm_fixed"}[options.answer_format]
     text = format_answer(
         record["ego_future"], record["meta_actions"] if ab.meta_action or not compact else None,
         prediction=reasoning.get("prediction") if ab.motion else None,

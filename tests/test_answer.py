@@ -114,3 +114,37 @@ def test_compact_dy_has_three_digits_and_round_trips():
     assert text == "### traj-cm: 0,045;3,005;0,000;0,1000;0,-050;0,-001"
     np.testing.assert_allclose(parse_answer(text).trajectory, traj, atol=1e-9)
     assert parse_answer("### traj-cm: 0,45;3,5;0,0;0,1000;0,-50;0,-1").trajectory.tolist() == traj.tolist()
+
+
+def test_cm_fixed_writes_fixed_width_steps_then_codes_and_round_trips():
+    from llavida_core.answer import format_cm_fixed
+
+    text = format_answer(TRAJ, ACTIONS, compact="cm_fixed")
+    assert text == "### traj-cm:+010,+450;+015,+450;-065,+450;+140,+450;+050,+450;+050,+454;SM,VRM,TRD"
+    parsed = parse_answer(text)
+    assert parsed.format == "cm_fixed" and parsed.meta_actions == ACTIONS
+    np.testing.assert_allclose(parsed.trajectory, np.round(TRAJ, 2), atol=1e-9)
+    kinds = {k: text[s:e] for s, e, k in answer_spans(text)}
+    assert kinds[SPAN_META] == "SM,VRM,TRD" and kinds[SPAN_TRAJECTORY] == text[12:-11]
+    # every step has the same width whatever its value; wider values widen, never truncate
+    steps = text[12:-11].split(";")
+    assert {len(s) for s in steps} == {9}
+    big = format_cm_fixed([[12.0, 15.0], [12.0, 30.0]] + [[12.0, 30.0 + k] for k in range(1, 5)], None)
+    assert big.startswith("### traj-cm:+1200,+1500;+000,+1500;+000,+100;")
+    np.testing.assert_allclose(parse_answer(big).trajectory[:2], [[12.0, 15.0], [12.0, 30.0]])
+
+
+def test_cm_fixed_without_codes_and_malformed_answers():
+    from llavida_core.answer import format_cm_fixed
+
+    bare = format_cm_fixed(TRAJ, None)
+    assert bare == "### traj-cm:+010,+450;+015,+450;-065,+450;+140,+450;+050,+450;+050,+454"
+    parsed = parse_answer(bare)
+    assert parsed.ok and parsed.meta_actions is None
+    assert [k for _, _, k in answer_spans(bare)] == [SPAN_TRAJECTORY]
+    # five steps, an unsigned step, a step cut short: unparsed, never a shifted trajectory
+    assert not parse_answer("### traj-cm: +010,+450;+015,+450;-065,+450;+140,+450;+050,+450;SM,SM,SM").ok
+    assert not parse_answer("### traj-cm: +010,+450;15,+450;-065,+450;+140,+450;+050,+450;+050,+454").ok
+    assert not parse_answer("### traj-cm: +010,+450;+015,+45;-065,+450;+140,+450;+050,+450;+050,+454").ok
+    # a seventh step is not silently dropped
+    assert not parse_answer(bare + ";+050,+454").ok

@@ -235,3 +235,53 @@ def test_system_layout_puts_the_constant_text_in_a_system_turn():
     assert prompt_messages(rec, system) == conv[:2] and prompt_messages(rec, schema) == [user_message(rec, schema)]
     both_out = system.model_copy(update={"ablations": Ablations(ego=False, objects=False)})
     assert [c["type"] for c in user_message(rec, both_out)["content"]] == ["image"]
+
+
+def test_cm_fixed_history_is_written_last_in_the_answers_own_notation():
+    rec = make_record(direct=True)
+    options = PromptOptions(layout="schema_first", answer_format="cm_fixed", history_format="cm_fixed",
+                            instruction="brief")
+    text = user_message(rec, options)["content"][-1]["text"]
+    steps = history_cm_steps(rec["ego_history"], rec["ego_history_mask"], fixed=True)
+    # the objects come first, the ego state last, and the history ends the turn
+    assert text.index("notable objects") < text.index("state information")
+    speed_cm = round(rec["ego"]["speed_mps"] * 50)
+    assert text.endswith(f"2-second history in cm steps per 0.5 s {steps}, velocity in cm per 0.5 s:+000,+{speed_cm:03d}.")
+    assert all(len(s) == 9 and s[0] in "+-" and s[5] in "+-" for s in steps.split(";"))
+    # a constant-velocity plan repeats the history's last step
+    hist = [[0.0, -18.0], [0.0, -13.5], [0.0, -9.0], [0.0, -4.5]]
+    assert history_cm_steps(hist, [1, 1, 1, 1], fixed=True) == ";".join(["+000,+450"] * 4)
+    answer = answer_text({**rec, "ego_future": [[0.0, 4.5 * k] for k in range(1, 7)]}, options)
+    assert answer.startswith("### traj-cm:" + ";".join(["+000,+450"] * 6) + ";")
+    assert parse_answer(answer).format == "cm_fixed"
+    # the other formats keep the paper's order: ego first
+    other = user_message(rec, PromptOptions(history_format="cm_steps"))["content"][-1]["text"]
+    assert other.index("state information") < other.index("notable objects")
+
+
+@pytest.mark.parametrize("backbone", ["qwen25vl", "internvl"])
+def test_cm_fixed_puts_the_first_answer_step_a_fixed_number_of_tokens_after_the_velocity(backbone):
+    """The copy distance must not depend on the signs or values (BPEs merge " -" but not " +").
+
+    Qwen2's pre-tokenizer makes every digit a token. LLaMA-3's groups up to three digits, which the real
+    vocabulary holds as one token each but the tiny preset's small BPE does not, so LLaVA-NeXT is left out.
+    """
+    from llavida_core.plugins import load_registry
+
+    tokenizer = load_registry().backbone(backbone).build_tokenizer("test")
+    options = PromptOptions(layout="schema_first", answer_format="cm_fixed", history_format="cm_fixed",
+                            instruction="brief")
+    distances = set()
+    for speed, first in ((9.06, [0.05, 4.53]), (3.1, [-0.62, 1.5]), (12.4, [1.31, 6.2]), (0.0, [0.0, 0.0])):
+        rec = make_record(direct=True)
+        rec["ego"] = {**rec["ego"], "speed_mps": speed}
+        rec["ego_future"] = [[first[0] * k, first[1] * k] for k in range(1, 7)]
+        prompt = user_message(rec, options)["content"][-1]["text"]
+        answer = answer_text(rec, options)
+        ids = tokenizer(prompt + "<end of turn>" + answer, add_special_tokens=False)["input_ids"]
+        velocity = tokenizer(prompt[:prompt.rindex(":") + 1], add_special_tokens=False)["input_ids"]
+        header = tokenizer(prompt + "<end of turn>" + answer[:answer.index(":") + 1],
+                           add_special_tokens=False)["input_ids"]
+        assert ids[:len(velocity)] == velocity and ids[:len(header)] == header
+        distances.add(len(header) - len(velocity))
+    assert len(distances) == 1

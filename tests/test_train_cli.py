@@ -57,7 +57,7 @@ def test_outputs_of_a_full_run(run_dir):
     cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert cfg["profile"] == "test" and cfg["backbone"] == "qwen25vl" and cfg["sft"]["lambda_weight"] == 1.2
     report = json.loads((run_dir / "eval" / "report.json").read_text())
-    assert set(report) == {"stages", "baselines", "pairs", "perception", "sft_checkpoint"}
+    assert set(report) == {"stages", "standstill", "baselines", "pairs", "perception", "sft_checkpoint"}
     assert set(report["stages"]) == {"sft", "tpo"} and "constant-velocity" in report["baselines"]
     assert set(report["pairs"]) == {"count", "dropped", "mean_gap_m", "rejected_unparsed"}
     assert report["perception"] == "gt" and report["sft_checkpoint"].startswith("checkpoint-")
@@ -76,6 +76,13 @@ def test_outputs_of_a_full_run(run_dir):
     assert trained["data_options"]["layout"] == "schema_first"
     assert "## Figures" in (run_dir / "eval" / "report.md").read_text() or \
         "constant-velocity" in (run_dir / "eval" / "report.md").read_text()
+    # the verdict: unparsed answers scored as standing still, so it covers every evaluated sample
+    for stage in ("sft", "tpo"):
+        block = report["standstill"][stage]
+        assert block["uniad"]["num_samples"] == 8 and 0 <= block["parse_rate"] <= 1
+    text = (run_dir / "eval" / "report.md").read_text()
+    assert text.splitlines()[2] == "## Verdict" and "**SFT+TPO**: avg L2" in text and "constant velocity" in text
+    assert (run_dir / "eval" / "l2_horizons.png").stat().st_size > 1000
 
 
 def test_rerun_skips_every_complete_stage(run_dir, capsys):

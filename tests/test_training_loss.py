@@ -7,6 +7,7 @@ import torch
 
 from llavida_core.answer import SPAN_META, SPAN_OTHER, SPAN_PROMPT, SPAN_REASONING, SPAN_TRAJECTORY
 from llavida_core.training.loss import (
+    chosen_nll,
     dpo_loss,
     sequence_logps,
     span_nll_means,
@@ -110,3 +111,11 @@ def test_sequence_logps_sums_answer_tokens_only():
     want = [sum(float(logp[i, t - 1, labels[i, t]]) for t in range(1, labels.shape[1]) if labels[i, t] != -100)
             for i in range(2)]
     assert sequence_logps(logits, labels).tolist() == pytest.approx(want, rel=1e-5)
+
+
+def test_chosen_nll_is_the_mean_token_nll_of_the_chosen_rows():
+    logits, labels, _ = _random_batch(4, b=2)
+    nll = token_nll(logits, labels)
+    valid = labels[:, 1:] != -100
+    want = float(nll[valid].sum() / valid.sum())
+    assert float(chosen_nll(sequence_logps(logits, labels), labels)) == pytest.approx(want, rel=1e-6)

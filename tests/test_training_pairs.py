@@ -103,3 +103,13 @@ def test_pairs_file_round_trip_and_validation(tmp_path):
     bad.write_text(json.dumps({"sample_token": "x"}) + "\n")
     with pytest.raises(UserError, match="lacks"):
         read_pairs(bad)
+
+
+def test_min_gap_drops_near_ties_and_keeps_an_unparsed_rejected():
+    assert choose([0.5, 0.7, 0.6], min_gap=0.25).drop == "small_gap"
+    c = choose([0.5, 0.9, 0.6], min_gap=0.25)
+    assert (c.chosen, c.rejected, c.drop) == (0, 1, None)
+    # an unparsed y- is infinitely far (the paper's ranking), unless unparsed answers are skipped
+    assert choose([0.5, None, 0.6], min_gap=0.25).rejected == 1
+    assert choose([0.5, None, 0.6], min_gap=0.25, unparsed="skip").drop == "small_gap"
+    assert choose([0.5, 0.7, 0.6]).drop is None  # off by default

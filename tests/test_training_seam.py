@@ -101,6 +101,12 @@ def test_dpo_trainer_loss_is_the_paper_loss(tmp_path):
     logps = sequence_logps(model(input_ids=inputs["input_ids"]).logits, inputs["labels"])
     want = dpo_loss(logps[:2], logps[2:], inputs["ref_logps"][:, 0], inputs["ref_logps"][:, 1], 0.1).mean()
     assert float(got.detach()) == pytest.approx(float(want.detach()), rel=1e-5)
+    # the opt-in rpo_alpha adds alpha x the mean NLL per token of the chosen answers
+    trainer.rpo_alpha = 0.5
+    with_sft = trainer.compute_loss(model, dict(inputs))
+    tokens = (inputs["labels"][:2, 1:] != -100).sum()
+    nll = -logps[:2].sum() / tokens
+    assert float(with_sft.detach()) == pytest.approx(float((want + 0.5 * nll).detach()), rel=1e-5)
 
 
 def test_make_trainer_trains_and_saves_checkpoints(tmp_path):

@@ -39,7 +39,15 @@ from llavida_core.errors import UserError
 from llavida_core.geometry import yaw_from_quat
 from llavida_core.io import read_json, write_json, write_jsonl
 from llavida_core.perception import DEFAULT_KAPPA_S, DEFAULT_L0_M, select_key_objects, selection_radius
-from llavida_core.prompts import Ablations, PromptOptions, conversation, ego_text, prediction_text
+from llavida_core.prompts import (
+    Ablations,
+    AnswerFormat,
+    HistoryFormat,
+    PromptOptions,
+    conversation,
+    ego_text,
+    prediction_text,
+)
 
 SCHEMA_VERSION = 1
 SPLITS = ("train", "val")
@@ -57,8 +65,8 @@ class BuildOptions(BaseModel):
     ablations: Ablations = Ablations()
     prompt_variant: Literal["default", "paper_verbatim"] = "default"
     object_history: bool = False  # 2 s object histories in the perception string
-    answer_format: Literal["canonical", "compact"] = "canonical"  # compact: opt-in one-line answer
-    history_format: Literal["waypoints", "cm_steps"] = "waypoints"  # cm_steps: opt-in ego history form
+    answer_format: AnswerFormat = "canonical"  # compact / cm_fixed: opt-in one-line answers
+    history_format: HistoryFormat = "waypoints"  # cm_steps / cm_fixed: opt-in ego history forms
     instruction: Literal["paper", "brief"] = "paper"  # brief: opt-in short task text
     perception: str = "gt"
     perception_options: dict[str, Any] = {}  # passed to the provider's configure(), e.g. score_threshold

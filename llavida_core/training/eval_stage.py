@@ -9,6 +9,7 @@ import numpy as np
 
 from llavida_core.answer import parse_answer
 from llavida_core.io import read_json, write_json, write_jsonl, write_text
+from llavida_core.training import verdict
 
 MODEL_STAGES = ("sft", "tpo")
 TITLES = {"sft": "SFT", "tpo": "SFT+TPO"}
@@ -59,12 +60,13 @@ def run_eval(ctx) -> None:
 
         raise UserError(f"{dataset.path}: no {split} records to evaluate")
     gt = subset_gt(load_gt(dataset.path, split=split), [s.token for s in samples])
-    stages, evaluations = {}, {}
+    stages, evaluations, standstill = {}, {}, {}
     for stage in MODEL_STAGES:
         if not ctx.complete(stage):
             continue
         answers = predict_stage(rt, stage, samples, work)
         parsed = {t: parse_answer(a) for t, a in answers.items()}
+        standstill[stage] = verdict.standstill_out(parsed, gt)
         if any(p.ok for p in parsed.values()):
             ev = run_evaluation(parsed, gt, allow_missing=True)
             stages[stage], evaluations[stage] = ev.out, ev
@@ -77,7 +79,8 @@ def run_eval(ctx) -> None:
         baselines[kind] = run_evaluation({t: preds[t] for t in gt.tokens if t in preds}, gt,
                                          allow_missing=True).out
         write_json(work / "baselines" / f"{kind}.json", baselines[kind])
-    report = {"stages": stages, "baselines": baselines}
+    report = {"stages": stages, "baselines": baselines,
+              "standstill": {s: {p: o[p] for p in ("stp3", "uniad", "parse_rate")} for s, o in standstill.items()}}
     pairs_summary = ctx.final("pairs") / "summary.json"
     if pairs_summary.is_file():
         s = read_json(pairs_summary)
@@ -86,6 +89,7 @@ def run_eval(ctx) -> None:
     if ctx.complete("sft"):
         report["sft_checkpoint"] = sft_checkpoint_note(ctx.run_dir)
     write_json(work / "report.json", report)
+    verdict.plot_l2(standstill, baselines, TITLES, work / "l2_horizons.png")
     scored = [s for s in MODEL_STAGES if s in evaluations]
     if scored:
         main = scored[-1]
@@ -113,7 +117,11 @@ def _fmt(v, nd=3):
 def summary_markdown(report: dict, ctx, n: int) -> str:
     cfg = ctx.config
     title = f"# llavida train: {cfg.backbone} ({cfg.preset or cfg.model}), profile `{cfg.profile}`, seed {cfg.seed}"
-    lines = [title, "", f"{n} {cfg.eval.split} samples; perception `{report['perception']}`.", ""]
+    lines = [title, "", "## Verdict", "", *verdict.verdict_lines(report.get("standstill", {}), report["baselines"], TITLES),
+             "", "Avg L2 over all evaluated samples, an unparsed answer scored as standing still.", "",
+             "![L2 per horizon](l2_horizons.png)", "",
+             f"{n} {cfg.eval.split} samples; perception `{report['perception']}`. Below: the evaluator's scores "
+             "over the answers that parse.", ""]
     rows = [(TITLES[s], o) for s, o in report["stages"].items()] + list(report["baselines"].items())
     lines += ["| method | parsed | UniAD avg L2 (m) | ST-P3 avg L2 (m) | UniAD avg col. (%) |", "|---|---|---|---|---|"]
     for name, o in rows:

@@ -76,6 +76,12 @@ def sequence_logps(logits, labels):
     return -token_nll(logits, labels).sum(dim=-1)
 
 
+def chosen_nll(chosen_logps, chosen_labels):
+    """Mean NLL per answer token of y+ over the batch (trl's ``rpo_alpha`` term)."""
+    tokens = chosen_labels[:, 1:].ne(IGNORE_INDEX).sum().clamp(min=1)
+    return -chosen_logps.sum() / tokens
+
+
 def dpo_loss(policy_chosen, policy_rejected, ref_chosen, ref_rejected, beta: float):
     """-log σ(β (Δθ − Δref)) per pair, Δ = log π(y+) − log π(y−) (the paper's TPO loss, eq. dpo)."""
     import torch.nn.functional as F

@@ -42,11 +42,12 @@ class Choice:
     drop: str | None  # why the prompt gives no pair ("no_parse", "tie"), else None
 
 
-def choose(distances: list[float | None], *, unparsed: str = "worst") -> Choice:
+def choose(distances: list[float | None], *, unparsed: str = "worst", min_gap: float | None = None) -> Choice:
     """Indices of y+ (smallest distance) and y- (largest; an unparsed answer counts as +inf).
 
     Ties resolve to the first index, so the choice is deterministic. ``unparsed="skip"`` never uses an
-    unparseable answer as y- (a named variant, not the paper's ranking).
+    unparseable answer as y- (a named variant, not the paper's ranking); ``min_gap`` drops a pair whose two
+    distances differ by less (``"small_gap"``, also a named variant).
     """
     parsed = [i for i, d in enumerate(distances) if d is not None]
     if not parsed:
@@ -58,6 +59,8 @@ def choose(distances: list[float | None], *, unparsed: str = "worst") -> Choice:
     worst = max(parsed, key=lambda i: (distances[i], -i))
     if distances[worst] == distances[best]:
         return Choice(None, None, "tie")
+    if min_gap is not None and distances[worst] - distances[best] < min_gap:
+        return Choice(None, None, "small_gap")
     return Choice(best, worst, None)
 
 
@@ -70,9 +73,9 @@ def score_samples(reward, texts: list[str], gt_traj, gt_mask, record: dict) -> l
 
 
 def build_pair(sample, texts: list[str], distances: list[float | None], *, seed: int, unparsed: str = "worst",
-               max_answer_words: int | None = None) -> tuple[dict | None, str | None]:
+               max_answer_words: int | None = None, min_gap: float | None = None) -> tuple[dict | None, str | None]:
     """A pairs.jsonl row for one prompt, or ``(None, reason)`` when it is dropped."""
-    c = choose(distances, unparsed=unparsed)
+    c = choose(distances, unparsed=unparsed, min_gap=min_gap)
     if c.drop:
         return None, c.drop
     chosen = texts[c.chosen]

@@ -67,7 +67,7 @@ def run_pairs(ctx) -> None:
         ds = score_samples(reward, ts, s.gt_traj, s.gt_mask, s.record)
         all_samples.append({"sample_token": s.token, "texts": ts, "d": ds})
         row, why = build_pair(s, ts, ds, seed=cfg.seed, unparsed=cfg.tpo.unparsed,
-                              max_answer_words=cfg.tpo.max_answer_words)
+                              max_answer_words=cfg.tpo.max_answer_words, min_gap=cfg.tpo.min_gap_m)
         if row is None:
             drops[why] = drops.get(why, 0) + 1
             continue
@@ -85,7 +85,7 @@ def run_pairs(ctx) -> None:
     parsed = sum(d is not None for r in all_samples for d in r["d"])
     write_json(ctx.work / "summary.json", {
         **summarize(rows, drops, len(prompts)), "k": cfg.tpo.k, "temperature": cfg.tpo.temperature,
-        "reward": cfg.tpo.reward, "unparsed": cfg.tpo.unparsed, "samples": n_texts,
+        "reward": cfg.tpo.reward, "unparsed": cfg.tpo.unparsed, "min_gap_m": cfg.tpo.min_gap_m, "samples": n_texts,
         "sample_parse_rate": parsed / n_texts if n_texts else None, "sampling_seconds": round(seconds, 2),
         "reference": "sft/model"})
 
@@ -151,7 +151,7 @@ def run_tpo(ctx) -> None:
     trainer = trl_seam.make_trainer(
         "dpo", model=policy.model, args=args, dataset=EncodedDataset(items, lambda x: x, cache=False),
         collator=PairCollator(policy, counter), module_keys=rt.backbone.module_keys, processor=policy.processor,
-        callbacks=rt.callbacks("tpo"), beta=cfg.tpo.beta,
+        callbacks=rt.callbacks("tpo"), beta=cfg.tpo.beta, rpo_alpha=cfg.tpo.rpo_alpha,
         lr_parts={"lr_llm": cfg.tpo.lr_llm, "lr_vision": cfg.tpo.lr_vision, "lr_projector": cfg.tpo.lr_projector})
     t0 = time.perf_counter()
     result, resume = trl_seam.train(trainer, trainer_dir)
@@ -162,7 +162,7 @@ def run_tpo(ctx) -> None:
                            stage="tpo", extra={"reference": "sft/model"})
     processes = trl_seam.world_size()
     write_json(work / "train_summary.json", {
-        "pairs": len(rows), "steps": trainer.state.global_step, "beta": cfg.tpo.beta,
+        "pairs": len(rows), "steps": trainer.state.global_step, "beta": cfg.tpo.beta, "rpo_alpha": cfg.tpo.rpo_alpha,
         "resumed_from": Path(resume).name if resume else None, "seconds": round(seconds, 2),
         "train_runtime_s": result.metrics.get("train_runtime"), "tokens": counter.tokens * processes,
         "tokens_per_s": round(counter.tokens * processes / seconds, 1) if seconds > 0 and not resume else None,

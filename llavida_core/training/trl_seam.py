@@ -25,7 +25,7 @@ from typing import Any, ClassVar
 import torch
 from transformers import Trainer, TrainerCallback, TrainingArguments
 
-from llavida_core.training.loss import dpo_loss, sequence_logps, weighted_sum
+from llavida_core.training.loss import chosen_nll, dpo_loss, sequence_logps, weighted_sum
 
 _WRAPPER_PARTS = re.compile(r"(^|\.)(base_model\.model|_fsdp_wrapped_module|_checkpoint_wrapped_module|module)\.")
 
@@ -175,6 +175,7 @@ class PairwiseDPOTrainer(_GroupedOptimizerMixin, Trainer):
 
     loss_is_scaled_for_ga = False  # a mean over pairs; the Trainer divides by the accumulation steps
     beta: float = 0.1
+    rpo_alpha: float = 0.0  # opt-in SFT term on y+ (trl's rpo_alpha); 0 = the paper's loss
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
         inputs = dict(inputs)
@@ -188,6 +189,8 @@ class PairwiseDPOTrainer(_GroupedOptimizerMixin, Trainer):
         ref = ref.to(logps.device, logps.dtype)
         losses = dpo_loss(logps[:n], logps[n:], ref[:, 0], ref[:, 1], self.beta)
         loss = losses.mean()
+        if self.rpo_alpha:
+            loss = loss + self.rpo_alpha * chosen_nll(logps[:n], labels[:n])
         if model.training:
             margin = ((logps[:n] - logps[n:]) - (ref[:, 0] - ref[:, 1])).detach()
             self._pair_stats.append((float((margin > 0).float().mean()), float(margin.mean())))
@@ -215,7 +218,7 @@ class StopAfterSteps(TrainerCallback):
 
 
 def make_trainer(kind: str, *, model, args: TrainingArguments, dataset, collator, module_keys, lr_parts: dict,
-                 processor=None, callbacks=(), beta: float = 0.1) -> Trainer:
+                 processor=None, callbacks=(), beta: float = 0.1, rpo_alpha: float = 0.0) -> Trainer:
     cls = {"sft": WeightedSFTTrainer, "dpo": PairwiseDPOTrainer}[kind]
     trainer = cls(model=model, args=args, train_dataset=dataset, data_collator=collator,
                   processing_class=processor, callbacks=list(callbacks))
@@ -223,6 +226,7 @@ def make_trainer(kind: str, *, model, args: TrainingArguments, dataset, collator
     trainer.lr_parts = dict(lr_parts)
     if kind == "dpo":
         trainer.beta = beta
+        trainer.rpo_alpha = rpo_alpha
         trainer._pair_stats = []
     return trainer
 

@@ -88,20 +88,21 @@ PRESETS = {
         "v_ffn": 64,
         "mrope": [2, 3, 3],
     },
-    # ~3.5 M parameters: the demo and benchmarks
+    # ~1.2 M parameters: the demo and benchmarks. Narrow on purpose: on 2 CPU cores the samples seen in the
+    # demo's minutes decide what it learns, and 128 x 4 sees ~2x the samples of 256 x 4 (docs/benchmarks.md).
     "tiny": {
         "vocab": 2048,
         "corpus": 1200,
-        "hidden": 256,
+        "hidden": 128,
         "layers": 4,
         "heads": 4,
         "kv": 2,
-        "ffn": 512,
+        "ffn": 256,
         "v_hidden": 64,
-        "v_depth": 4,
+        "v_depth": 2,
         "v_heads": 4,
         "v_ffn": 128,
-        "mrope": [8, 12, 12],
+        "mrope": [4, 6, 6],
     },
 }
 
