@@ -39,9 +39,9 @@ sft:
   select: val_l2
   select_max_samples: 32
 tpo:
-  lr_llm: 0.0001
-  lr_projector: 0.0001
-  epochs: 1
+  lr_llm: 3.0e-05
+  lr_projector: 3.0e-05
+  epochs: 2
   per_device_batch: 2
   global_batch: 4
   k: 8

@@ -100,6 +100,10 @@ class TPOConfig(TrainCommon):
     # Opt-in pair filter (not the paper's): a prompt whose y- is within this many metres of d of its y+ gives
     # no pair (drop reason "small_gap"); an unparsed y- counts as infinitely far. None = the paper's ranking.
     min_gap_m: float | None = Field(None, ge=0)
+    # y- of a pair: "worst" (the paper's: the sample farthest from the GT) or the opt-in "greedy" (the
+    # reference's greedy answer, when the best sample beats it by min_gap_m or more: DPO then moves the answer
+    # that is evaluated toward a better sample).
+    rejected: Literal["worst", "greedy"] = "worst"
     # Opt-in SFT term on y+ (trl's rpo_alpha): loss = DPO + rpo_alpha * mean NLL per token of y+. 0 = the paper.
     rpo_alpha: float = Field(0.0, ge=0)
     max_prompts: int | None = Field(None, ge=1)  # cap on training prompts sampled; None = all
@@ -176,9 +180,9 @@ PROFILES: dict[str, dict] = {
         },
         "tpo": {
             # Pairs of two parsed answers at least 0.2 m of d apart (unparsed: skip, min_gap_m), best of K = 8
-            # at tau 0.7, and the SFT term on y+ (rpo_alpha): the paper's pairs (unparsed y-, tau 1.0) made the
-            # tiny planner worse (docs/benchmarks.md "Recipe").
-            "lr_llm": 1e-4, "lr_projector": 1e-4, "epochs": 1, "per_device_batch": 2, "global_batch": 4,
+            # at tau 0.7, the SFT term on y+ (rpo_alpha), a small lr: the paper's pairs (unparsed y-, tau 1.0)
+            # and lr 1e-4 made the tiny planner worse or noisier (docs/benchmarks.md "Recipe").
+            "lr_llm": 3e-5, "lr_projector": 3e-5, "epochs": 2, "per_device_batch": 2, "global_batch": 4,
             "k": 8, "temperature": 0.7, "max_new_tokens": 100, "sample_batch": 8, "max_prompts": 96,
             "unparsed": "skip", "min_gap_m": 0.2, "rpo_alpha": 1.0, "save_steps": 50, "logging_steps": 5,
         },

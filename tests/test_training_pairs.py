@@ -13,6 +13,7 @@ from llavida_core.training.pairs import (
     PAIR_FIELDS,
     build_pair,
     choose,
+    choose_against,
     read_pairs,
     score_samples,
     summarize,
@@ -113,3 +114,19 @@ def test_min_gap_drops_near_ties_and_keeps_an_unparsed_rejected():
     assert choose([0.5, None, 0.6], min_gap=0.25).rejected == 1
     assert choose([0.5, None, 0.6], min_gap=0.25, unparsed="skip").drop == "small_gap"
     assert choose([0.5, 0.7, 0.6]).drop is None  # off by default
+
+
+def test_greedy_rejected_pairs_the_best_sample_with_the_greedy_answer():
+    # y- is the greedy answer (index K) when the best sample beats it by the gap
+    c = choose_against([0.5, 2.0, 0.9], 1.0, min_gap=0.25)
+    assert (c.chosen, c.rejected, c.drop) == (0, 3, None)
+    assert choose_against([0.9, 2.0], 1.0, min_gap=0.25).drop == "greedy_best"
+    assert choose_against([1.0, 2.0], 1.0).drop == "greedy_best"  # no margin at all
+    assert choose_against([None, None], 1.0).drop == "no_parse"
+    # an unparsed greedy answer is y- under the paper's ranking, skipped with unparsed: skip
+    assert choose_against([0.5], None).rejected == 1
+    assert choose_against([0.5], None, unparsed="skip").drop == "no_parse"
+    texts = [answer(0.5), answer(3.0)]
+    row, why = build_pair(sample(), texts, [0.5, 3.0], seed=0, greedy=(answer(1.5), 1.5))
+    assert why is None and row["chosen"] == texts[0] and row["rejected"] == answer(1.5)
+    assert (row["chosen_d"], row["rejected_d"], row["k"], row["num_parsed"]) == (0.5, 1.5, 2, 2)

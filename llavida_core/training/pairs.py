@@ -42,6 +42,22 @@ class Choice:
     drop: str | None  # why the prompt gives no pair ("no_parse", "tie"), else None
 
 
+def choose_against(distances: list[float | None], rejected_d: float | None, *, unparsed: str = "worst",
+                   min_gap: float | None = None) -> Choice:
+    """y+ = the best sample, y- = a fixed answer (the greedy one, index ``len(distances)``) with distance
+    ``rejected_d`` (None: unparsed, kept only when ``unparsed="worst"``); dropped unless y+ beats it by
+    ``min_gap`` (any margin when None): ``"no_parse"``, ``"greedy_best"``."""
+    parsed = [i for i, d in enumerate(distances) if d is not None]
+    if not parsed:
+        return Choice(None, None, "no_parse")
+    best = min(parsed, key=lambda i: (distances[i], i))
+    if rejected_d is None:
+        return Choice(best, len(distances), None) if unparsed == "worst" else Choice(None, None, "no_parse")
+    if rejected_d - distances[best] < (min_gap or 0.0) or rejected_d == distances[best]:
+        return Choice(None, None, "greedy_best")
+    return Choice(best, len(distances), None)
+
+
 def choose(distances: list[float | None], *, unparsed: str = "worst", min_gap: float | None = None) -> Choice:
     """Indices of y+ (smallest distance) and y- (largest; an unparsed answer counts as +inf).
 
@@ -73,11 +89,20 @@ def score_samples(reward, texts: list[str], gt_traj, gt_mask, record: dict) -> l
 
 
 def build_pair(sample, texts: list[str], distances: list[float | None], *, seed: int, unparsed: str = "worst",
-               max_answer_words: int | None = None, min_gap: float | None = None) -> tuple[dict | None, str | None]:
-    """A pairs.jsonl row for one prompt, or ``(None, reason)`` when it is dropped."""
-    c = choose(distances, unparsed=unparsed, min_gap=min_gap)
+               max_answer_words: int | None = None, min_gap: float | None = None,
+               greedy: tuple[str, float | None] | None = None) -> tuple[dict | None, str | None]:
+    """A pairs.jsonl row for one prompt, or ``(None, reason)`` when it is dropped.
+
+    ``greedy`` = (text, distance) of the reference's greedy answer makes it y- (``tpo.rejected: greedy``).
+    """
+    if greedy is None:
+        c = choose(distances, unparsed=unparsed, min_gap=min_gap)
+    else:
+        c = choose_against(distances, greedy[1], unparsed=unparsed, min_gap=min_gap)
     if c.drop:
         return None, c.drop
+    k = len(texts)
+    texts, distances = (texts, distances) if greedy is None else ([*texts, greedy[0]], [*distances, greedy[1]])
     chosen = texts[c.chosen]
     if not survives_truncation(chosen, max_answer_words):
         return None, "truncated"
@@ -89,8 +114,8 @@ def build_pair(sample, texts: list[str], distances: list[float | None], *, seed:
         "rejected": texts[c.rejected],
         "chosen_d": distances[c.chosen],
         "rejected_d": distances[c.rejected],
-        "k": len(texts),
-        "num_parsed": sum(d is not None for d in distances),
+        "k": k,
+        "num_parsed": sum(d is not None for d in distances[:k]),
         "seed": seed,
     }
     return row, None

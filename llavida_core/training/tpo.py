@@ -60,14 +60,24 @@ def run_pairs(ctx) -> None:
     texts = sample_answers(ref, encoded, cfg.tpo.k, cfg.tpo.temperature, cfg.tpo.max_new_tokens, cfg.seed,
                            batch_size=cfg.tpo.sample_batch, top_p=cfg.tpo.top_p, prefix=prefix,
                            desc=f"sampling K={cfg.tpo.k}")
+    greedy = [None] * len(prompts)
+    if cfg.tpo.rejected == "greedy":
+        from llavida_core.training.sampling import greedy_answers
+
+        greedy = greedy_answers(ref, encoded, cfg.tpo.max_new_tokens, batch_size=cfg.tpo.sample_batch,
+                                prefix=prefix, desc="greedy answers")
     seconds = time.perf_counter() - t0
     reward = rt.reward()
     rows, drops, all_samples = [], {}, []
-    for s, ts in zip(prompts, texts):
+    for s, ts, g in zip(prompts, texts, greedy):
         ds = score_samples(reward, ts, s.gt_traj, s.gt_mask, s.record)
-        all_samples.append({"sample_token": s.token, "texts": ts, "d": ds})
+        entry = {"sample_token": s.token, "texts": ts, "d": ds}
+        if g is not None:
+            g = (g, score_samples(reward, [g], s.gt_traj, s.gt_mask, s.record)[0])
+            entry["greedy"], entry["greedy_d"] = g
+        all_samples.append(entry)
         row, why = build_pair(s, ts, ds, seed=cfg.seed, unparsed=cfg.tpo.unparsed,
-                              max_answer_words=cfg.tpo.max_answer_words, min_gap=cfg.tpo.min_gap_m)
+                              max_answer_words=cfg.tpo.max_answer_words, min_gap=cfg.tpo.min_gap_m, greedy=g)
         if row is None:
             drops[why] = drops.get(why, 0) + 1
             continue
@@ -85,7 +95,8 @@ def run_pairs(ctx) -> None:
     parsed = sum(d is not None for r in all_samples for d in r["d"])
     write_json(ctx.work / "summary.json", {
         **summarize(rows, drops, len(prompts)), "k": cfg.tpo.k, "temperature": cfg.tpo.temperature,
-        "reward": cfg.tpo.reward, "unparsed": cfg.tpo.unparsed, "min_gap_m": cfg.tpo.min_gap_m, "samples": n_texts,
+        "reward": cfg.tpo.reward, "unparsed": cfg.tpo.unparsed, "min_gap_m": cfg.tpo.min_gap_m,
+        "rejected": cfg.tpo.rejected, "samples": n_texts,
         "sample_parse_rate": parsed / n_texts if n_texts else None, "sampling_seconds": round(seconds, 2),
         "reference": "sft/model"})
 

@@ -103,6 +103,9 @@ PRESETS = {
         "v_heads": 4,
         "v_ffn": 128,
         "mrope": [4, 6, 6],
+        # 16 rotary frequencies (head_dim 32): at theta 1e6 only ~3 turn within a 400-token prompt, too few
+        # to copy a digit from exactly 10 tokens back; 1e4 keeps more of them fast (docs/benchmarks.md).
+        "rope_theta": 1e4,
     },
 }
 
@@ -186,7 +189,8 @@ class Qwen25VL(HFBackbone):
                 "num_attention_heads": s["heads"],
                 "num_key_value_heads": s["kv"],
                 "max_position_embeddings": 8192,
-                "rope_parameters": {"rope_type": "default", "rope_theta": 1e6, "mrope_section": s["mrope"]},
+                "rope_parameters": {"rope_type": "default", "rope_theta": s.get("rope_theta", 1e6),
+                                    "mrope_section": s["mrope"]},
                 "tie_word_embeddings": False,
                 "bos_token_id": None,
                 "eos_token_id": ids["<|im_end|>"],
