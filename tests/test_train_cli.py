@@ -93,7 +93,10 @@ def test_rerun_skips_every_complete_stage(run_dir, capsys):
     assert (run_dir / "eval" / "report.json").read_bytes() == before
 
 
-def test_killed_sft_resumes_from_its_checkpoint_and_matches(run_dir, tmp_path):
+@pytest.mark.parametrize("cut_short", [False, True], ids=["killed-after-checkpoint-2", "checkpoint-4-cut-short"])
+def test_killed_sft_resumes_from_its_checkpoint_and_matches(run_dir, tmp_path, capsys, cut_short):
+    """Killed after checkpoint-2; or killed while checkpoint-4 was written (its trainer_state.json cut short),
+    which is skipped with a note. Either way the rerun resumes from checkpoint-2 and matches."""
     from llavida_core.commands.train_cmd import run
     from llavida_core.training.trl_seam import StopAfterSteps
 
@@ -101,10 +104,14 @@ def test_killed_sft_resumes_from_its_checkpoint_and_matches(run_dir, tmp_path):
     cfg = resolve(overrides={"backbone": "qwen25vl", "preset": "test"})
     registry = load_registry()
     with pytest.raises(KeyboardInterrupt):
-        run(dest, cfg, registry, ["build", "sft"], callbacks={"sft": [StopAfterSteps(2)]})
+        run(dest, cfg, registry, ["build", "sft"], callbacks={"sft": [StopAfterSteps(SFT_STEPS if cut_short else 2)]})
     assert not (dest / "sft").exists()
     assert (dest / ".partial" / "sft" / "trainer" / "checkpoint-2").is_dir()
+    if cut_short:
+        state = dest / ".partial" / "sft" / "trainer" / f"checkpoint-{SFT_STEPS}" / "trainer_state.json"
+        state.write_text(state.read_text()[:40])
     assert run(dest, cfg, registry, ["build", "sft"]) == {"build": "skipped", "sft": "done"}
+    assert ("skipping incomplete checkpoint" in capsys.readouterr().err) == cut_short
     summary = json.loads((dest / "sft" / "train_summary.json").read_text())
     assert summary["resumed_from"] == "checkpoint-2" and summary["steps"] == SFT_STEPS
     final = f"checkpoint-{SFT_STEPS}"

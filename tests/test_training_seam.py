@@ -138,3 +138,33 @@ def test_module_part_prefers_the_longest_prefix():
     assert module_part(keys, "base_model.model.model.language_model.layers.0.q_proj.lora_A.default.weight") \
         == "language"
     assert module_part(keys, "lm_head.weight") == "language"
+
+
+def test_last_checkpoint_skips_checkpoints_a_kill_cut_short(tmp_path, capsys):
+    import json
+
+    from llavida_core.training.trl_seam import checkpoint_problem, last_checkpoint
+
+    def make(step, **skip):
+        d = tmp_path / f"checkpoint-{step}"
+        d.mkdir()
+        files = {"trainer_state.json": json.dumps({"global_step": step}), "model.safetensors": "w",
+                 "optimizer.pt": "o", "scheduler.pt": "s"}
+        for name, text in files.items():
+            if name not in skip.get("without", ()):
+                (d / name).write_text(text)
+        return d
+
+    assert last_checkpoint(tmp_path / "none") is None
+    make(2)
+    make(10)
+    assert last_checkpoint(tmp_path) == str(tmp_path / "checkpoint-10")  # numeric, not lexical order
+    (tmp_path / "checkpoint-10" / "trainer_state.json").write_text('{"global_st')
+    assert last_checkpoint(tmp_path) == str(tmp_path / "checkpoint-2")
+    assert "skipping incomplete checkpoint" in capsys.readouterr().err
+    for i, missing in enumerate(("optimizer.pt", "scheduler.pt", "model.safetensors", "trainer_state.json")):
+        assert checkpoint_problem(make(20 + i, without=(missing,))) is not None
+    stale = make(7)
+    (stale / "trainer_state.json").write_text(json.dumps({"global_step": 6}))
+    assert "does not match" in checkpoint_problem(stale)
+    assert checkpoint_problem(tmp_path / "checkpoint-2") is None

@@ -265,12 +265,50 @@ def train(trainer: Trainer, output_dir):
         log.setLevel(level)
 
 
+def checkpoint_problem(path) -> str | None:
+    """Why a ``checkpoint-N`` directory cannot be resumed from (a kill mid-save), or None when it is whole.
+
+    transformers' ``get_last_checkpoint`` only looks at the name, so a checkpoint cut short by a kill was
+    picked on every rerun and failed every time (``trainer_state.json`` missing or truncated).
+    """
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        state = json.loads((path / "trainer_state.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "no readable trainer_state.json"
+    if not isinstance(state, dict) or state.get("global_step") != int(path.name.rsplit("-", 1)[-1]):
+        return "trainer_state.json does not match its step"
+    weights = ("model.safetensors", "model.safetensors.index.json", "adapter_model.safetensors",
+               "pytorch_model.bin")
+    if not any((path / w).is_file() for w in weights):
+        return "no model weights"
+    for name in ("optimizer.pt", "scheduler.pt"):
+        if not (path / name).is_file():
+            return f"no {name}"
+    return None
+
+
 def last_checkpoint(output_dir) -> str | None:
-    import os
+    """The newest complete ``checkpoint-N`` in ``output_dir``; incomplete ones are skipped with a note."""
+    import re
+    import sys
+    from pathlib import Path
 
-    from transformers.trainer_utils import get_last_checkpoint
-
-    return get_last_checkpoint(str(output_dir)) if os.path.isdir(output_dir) else None
+    root = Path(output_dir)
+    if not root.is_dir():
+        return None
+    found = sorted((int(m.group(1)), p) for p in root.iterdir()
+                   if p.is_dir() and (m := re.fullmatch(r"checkpoint-(\d+)", p.name)))
+    for _, path in reversed(found):
+        problem = checkpoint_problem(path)
+        if problem is None:
+            return str(path)
+        print(f"note: skipping incomplete checkpoint {path} ({problem}); resuming from an earlier one",
+              file=sys.stderr)
+    return None
 
 
 def total_steps(num_samples: int, cfg, processes: int) -> int:
