@@ -1,4 +1,4 @@
-"""The answer grammar (METRICS.md "Answers"): formatting, loss spans, and the one parser.
+"""The answer grammar (docs/metrics.md "Answers"): formatting, loss spans, and the one parser.
 
 Canonical answer (paper appendix B)::
 
@@ -33,7 +33,7 @@ LATERAL_CODES = {"TURN_LEFT": "TL", "CHANGE_LANE_LEFT": "CL", "VEER_LEFT": "VL",
                  "VEER_RIGHT": "VR", "CHANGE_LANE_RIGHT": "CR", "TURN_RIGHT": "TR"}
 LONGITUDINAL_CODES = {"REVERSE": "R", "BRAKE_TO_STOP": "B", "DECELERATE": "D", "MAINTAIN": "M", "ACCELERATE": "A"}
 
-# Span ids of answer tokens (DESIGN.md "Loss spans"). Prompt and image tokens are SPAN_PROMPT.
+# Span ids of answer tokens (docs/data-format.md "Loss spans"). Prompt and image tokens are SPAN_PROMPT.
 SPAN_PROMPT, SPAN_OTHER, SPAN_REASONING, SPAN_META, SPAN_TRAJECTORY = 0, 1, 2, 3, 4
 SPAN_NAMES = {SPAN_PROMPT: "prompt", SPAN_OTHER: "other", SPAN_REASONING: "reasoning", SPAN_META: "meta_action",
               SPAN_TRAJECTORY: "trajectory"}

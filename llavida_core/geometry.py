@@ -1,6 +1,6 @@
 """Frames and transforms: global -> ego -> BEV, yaw, quaternions. The one geometry module.
 
-Frames (METRICS.md "The frame"):
+Frames (docs/metrics.md "The frame"):
 
 * ``global``: the nuScenes map frame (x east, y north, z up); annotation and ego-pose translations live here.
 * ``ego``: the ego-pose frame of a sample_data (x forward, y left, z up; origin at the rear axle).

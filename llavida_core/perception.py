@@ -1,4 +1,4 @@
-"""The perception-provider interface: key objects of a keyframe in the BEV frame (METRICS.md "The frame").
+"""The perception-provider interface: key objects of a keyframe in the BEV frame (docs/metrics.md "The frame").
 
 Providers: ``gt`` (annotations; training) and ``bevformer`` (detections; evaluation). Both feed the same
 prompt. Selection of critical objects within L(v) = L0 + kappa * |v| is shared here.

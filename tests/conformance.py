@@ -269,7 +269,7 @@ def _nospace(text: str) -> str:
 
 
 def check_span_labels(backbone: Backbone, loaded: LoadedBackbone) -> None:
-    """Span ids follow DESIGN.md "Loss spans", through image-token expansion, for both answer forms."""
+    """Span ids follow docs/data-format.md "Loss spans", through image-token expansion, for both answer forms."""
     import torch
 
     image_id = _image_token_id(loaded)

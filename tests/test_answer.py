@@ -1,4 +1,4 @@
-"""The answer grammar: formatting, loss spans (DESIGN.md "Loss spans") and parsing round trips."""
+"""The answer grammar: formatting, loss spans (docs/data-format.md "Loss spans") and parsing round trips."""
 
 import numpy as np
 import pytest

@@ -283,7 +283,7 @@ def test_export_gt_maps_put_the_scripted_car_where_metrics_says(ds, tables, buil
             want_s = _brute_map(tables, tok, nxt, ("vehicle.", "human.pedestrian."))[::-1]
             np.testing.assert_array_equal(uniad[tok][0, k].astype(bool), want_u)
             np.testing.assert_array_equal(stp3[tok][0, k].astype(bool), want_s)
-            # the scripted obstacle car: the cell of its centre by METRICS.md's point test is set
+            # the scripted obstacle car: the cell of its centre by the point test of docs/metrics.md is set
             ann = next((a for a in tables.anns_of[nxt] if a["instance_token"] == obstacle), None)
             if ann is not None:
                 x, y = tables.to_bev(tok, ann["translation"])[:2]

@@ -1,4 +1,4 @@
-"""Rule-based meta-action labels (DESIGN.md "Data contracts") on hand-made pose sequences."""
+"""Rule-based meta-action labels (docs/data-format.md "Meta-actions") on hand-made pose sequences."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""The vectorised occupancy rasteriser against METRICS.md "Making the maps" and a brute-force reference."""
+"""The vectorised occupancy rasteriser against docs/metrics.md "Making the maps" and a brute-force reference."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""Golden cases built by hand from METRICS.md (both stored layouts, the quirks that decide numbers)."""
+"""Golden cases built by hand from docs/metrics.md (both stored layouts, the quirks that decide numbers)."""
 
 import numpy as np
 import pytest

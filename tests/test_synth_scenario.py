@@ -1,4 +1,4 @@
-"""Scripted manoeuvres show in the poses with the meta-actions they promise (DESIGN.md rules)."""
+"""Scripted manoeuvres show in the poses with the meta-actions they promise (docs/data-format.md "Meta-actions")."""
 
 import json
 import math

@@ -1,6 +1,6 @@
 """Encoding a conversation + images into model inputs with per-token span ids, and batching.
 
-The scheme (one source of truth for spans, DESIGN.md "Loss spans"):
+The scheme (one source of truth for spans, docs/data-format.md "Loss spans"):
 
 1. Render the prompt messages with the model's chat template and ``add_generation_prompt=True``; run
    the processor on that text and the images. The processor expands each image placeholder into the

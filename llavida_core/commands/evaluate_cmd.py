@@ -1,4 +1,4 @@
-"""`llavida evaluate`, `llavida baseline` and `llavida bench evaluator` (planning metrics, METRICS.md)."""
+"""`llavida evaluate`, `llavida baseline` and `llavida bench evaluator` (planning metrics, docs/metrics.md)."""
 
 from __future__ import annotations
 

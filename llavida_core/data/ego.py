@@ -6,7 +6,7 @@ LIDAR_TOP sample_data) in the current keyframe's BEV frame: the VAD / UniAD conv
 Speed, acceleration and yaw rate come from the CAN bus ``pose`` messages when the dataroot has them
 (the last message at or before the keyframe: ``vel[0]``, ``accel[0]``, ``rotation_rate[2]``), else from
 the ego poses of the scene's LIDAR_TOP sample_data (sweeps included, 20 Hz on nuScenes) by central finite
-differences. Meta-action speeds always come from poses (DESIGN.md).
+differences. Meta-action speeds always come from poses (docs/data-format.md "Meta-actions").
 """
 
 from __future__ import annotations

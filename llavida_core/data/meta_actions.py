@@ -1,4 +1,4 @@
-"""Meta-action labels from ego poses (paper appendix A.1; the gaps filled as DESIGN.md "Data contracts" says).
+"""Meta-action labels from ego poses (paper appendix A.1; the gaps filled as docs/data-format.md "Meta-actions" says).
 
 Three 1-second windows after the current keyframe. ``meta_actions`` label each interval [k, k+1] s (the training
 labels); ``meta_actions_cumulative`` label [0, k+1] s with the same thresholds (for reasoning verification).

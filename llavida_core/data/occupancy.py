@@ -1,4 +1,4 @@
-"""BEV occupancy maps of the future steps (METRICS.md "Making the maps"), rasterised with numpy.
+"""BEV occupancy maps of the future steps (docs/metrics.md "Making the maps"), rasterised with numpy.
 
 Grid: [-50, 50] m on both axes at 0.5 m, 200 x 200. UniAD layout: row i at y = -49.75 + 0.5 i (forward),
 column j at x = -49.75 + 0.5 j (right). A cell is set iff its centre lies inside (or on the edge of) the

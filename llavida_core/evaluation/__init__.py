@@ -1,4 +1,4 @@
-"""Planning evaluation (METRICS.md): both protocols, meta-action accuracy, baselines, reports.
+"""Planning evaluation (docs/metrics.md): both protocols, meta-action accuracy, baselines, reports.
 
 Public API (see docs/metrics.md)::
 

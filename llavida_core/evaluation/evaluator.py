@@ -1,4 +1,4 @@
-"""The evaluator end to end: predictions + GT -> the OUT.json dict (coverage rules of METRICS.md "Inputs")."""
+"""The evaluator end to end: predictions + GT -> the OUT.json dict (coverage rules of docs/metrics.md "Inputs")."""
 
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Ground truth for the evaluator: the in-memory form, the llavida npz layout, and the Agent-Driver pickles.
 
 Occupancy is kept bit-packed along the last axis (``np.packbits(maps, axis=-1)``: (N, 6, 200, 25) uint8)
-in the stored layouts of METRICS.md: UniAD rows forward / columns right, ST-P3 rows reversed.
+in the stored layouts of docs/metrics.md: UniAD rows forward / columns right, ST-P3 rows reversed.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ class GroundTruth:
 
 
 def _drop_current(arr: np.ndarray, step_axis: int, what: str) -> np.ndarray:
-    """GT arrays with 7 steps carry the current step first: drop it (METRICS.md "Inputs")."""
+    """GT arrays with 7 steps carry the current step first: drop it (docs/metrics.md "Inputs")."""
     if arr.shape[step_axis] == N_STEPS + 1:
         return np.take(arr, np.arange(1, N_STEPS + 1), axis=step_axis)
     if arr.shape[step_axis] != N_STEPS:

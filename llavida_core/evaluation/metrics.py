@@ -1,4 +1,4 @@
-"""Open-loop planning metrics, vectorised over samples (METRICS.md, both protocols).
+"""Open-loop planning metrics, vectorised over samples (docs/metrics.md, both protocols).
 
 Data in, numbers out: :func:`evaluate_arrays` takes stacked arrays and returns one block per protocol.
 Occupancy stays bit-packed (``np.packbits(maps, axis=-1)``, (N, 6, 200, 25) uint8, the *stored* layouts):

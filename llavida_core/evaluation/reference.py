@@ -1,4 +1,4 @@
-"""A straightforward per-sample implementation of METRICS.md, written apart from :mod:`.metrics`.
+"""A straightforward per-sample implementation of docs/metrics.md, written apart from :mod:`.metrics`.
 
 It mirrors the reference evaluator's shape (one sample at a time, dense maps, the ST-P3 map flipped
 before the test, Python integer truncation) and exists only to cross-check the vectorised code: the

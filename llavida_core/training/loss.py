@@ -1,7 +1,7 @@
 """The span-weighted SFT loss of §3.3: L = L_reason + λ (L_traj + L_meta).
 
 Per-token weights come from the span ids the backbone's ``encode`` aligned through image-token expansion
-(DESIGN.md "Loss spans"): reasoning 1, meta-action λ, trajectory λ, other assistant tokens 1, prompt and
+(docs/data-format.md "Loss spans"): reasoning 1, meta-action λ, trajectory λ, other assistant tokens 1, prompt and
 image tokens 0. The loss is Σ w·nll / Σ w over the *global* batch (every micro-batch of one optimizer
 step on every process), so gradient accumulation and several processes give the loss of one big batch.
 """

@@ -10,7 +10,7 @@ Two ``Trainer`` subclasses, overriding only public, documented extension points
   reference log-probs computed beforehand from the explicitly loaded SFT checkpoint. We do not use
   ``trl.DPOTrainer``: it re-tokenises prompts with the processor's own path (our custom processors and
   image tilers would have to match it token for token), refuses precomputed reference log-probs for vision
-  data, and rebuilds the reference from ``config._name_or_path`` when none is given (STACK.md).
+  data, and rebuilds the reference from ``config._name_or_path`` when none is given.
 
 Everything here is the Trainer's machinery: checkpoints every ``save_steps``, ``resume_from_checkpoint``,
 LR schedule, progress bar, torchrun/accelerate process groups.
@@ -73,7 +73,7 @@ def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None 
         save_steps=cfg.save_steps,
         save_total_limit=cfg.save_total_limit,
         bf16=bf16,
-        activation_checkpointing=False,  # STACK.md: trl's default; ~15x slower steps on CPU and nothing saved here
+        activation_checkpointing=False,  # trl's default is on; ~15x slower steps on CPU and nothing saved here
         use_cpu=not cuda,
         seed=seed,
         data_seed=seed,

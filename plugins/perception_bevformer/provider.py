@@ -2,7 +2,7 @@
 
 Detections (global frame) above ``score_threshold`` are tracked over the keyframes of their scene
 (:mod:`.tracker`); each object of the current keyframe gets its position, yaw and velocity in the current
-BEV frame (METRICS.md "The frame") and the history of its track at -2.0 ... -0.5 s, also in the current
+BEV frame (docs/metrics.md "The frame") and the history of its track at -2.0 ... -0.5 s, also in the current
 frame, with a mask for steps where the track was not detected. Detected objects carry no future.
 
 Context: ``objects(context, sample_token)`` takes the builder's ``PerceptionContext`` (its

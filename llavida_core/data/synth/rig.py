@@ -14,7 +14,7 @@ import numpy as np
 
 from llavida_core.geometry import rotation_to_quat
 
-# Renault Zoe: wheelbase and the box the occupancy metric uses (METRICS.md "Grid and ego box").
+# Renault Zoe: wheelbase and the box the occupancy metric uses (docs/metrics.md "What is computed").
 WHEELBASE_M = 2.588
 EGO_LENGTH_M = 4.084
 EGO_WIDTH_M = 1.85
