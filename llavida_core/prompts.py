@@ -187,24 +187,26 @@ def history_cm_steps(points, mask, fixed: bool = False) -> str:
 
 
 def ego_text(record: dict, history_format: str = "waypoints") -> str:
-    """Speed, acceleration, yaw rate, 2 s history (waypoints or cm steps), mission goal; two decimals."""
+    """Speed, acceleration, yaw rate, 2 s history (waypoints or cm steps), mission goal; two decimals.
+
+    With ``cm_fixed`` the history and the velocity (one more cm step) come last, in the answer's own notation,
+    so a copy of them sits at a fixed distance from the answer.
+    """
     ego = record["ego"]
-    if history_format == "cm_fixed":  # the answer's own notation, last, so a copy sits at a fixed distance
-        hist = history_cm_steps(record["ego_history"], record["ego_history_mask"], fixed=True)
+    state = (f"speed {_f(ego['speed_mps'])} m/s, acceleration {_f(ego['acceleration_mps2'])} m/s^2, "
+             f"yaw rate {_f(ego['yaw_rate_radps'])} rad/s")
+    mission = f"mission goal: {MISSION_TEXT.get(ego['mission_goal'], ego['mission_goal'])}"
+    points, mask = record["ego_history"], record["ego_history_mask"]
+    if history_format == "cm_fixed":
         velocity = format_fixed_steps([[0, round(float(ego["speed_mps"]) * 50)]])  # cm per 0.5 s along +y
-        return (f"speed {_f(ego['speed_mps'])} m/s, acceleration {_f(ego['acceleration_mps2'])} m/s^2, "
-                f"yaw rate {_f(ego['yaw_rate_radps'])} rad/s, "
-                f"mission goal: {MISSION_TEXT.get(ego['mission_goal'], ego['mission_goal'])}, "
-                f"2-second history in cm steps per 0.5 s {hist}, velocity in cm per 0.5 s:{velocity}")
+        return (f"{state}, {mission}, 2-second history in cm steps per 0.5 s "
+                f"{history_cm_steps(points, mask, fixed=True)}, velocity in cm per 0.5 s:{velocity}")
     if history_format == "cm_steps":
-        hist_s = "2-second history in cm steps per 0.5 s " + history_cm_steps(record["ego_history"],
-                                                                            record["ego_history_mask"])
+        hist_s = "2-second history in cm steps per 0.5 s " + history_cm_steps(points, mask)
     else:
-        hist = _valid_points(record["ego_history"], record["ego_history_mask"])
+        hist = _valid_points(points, mask)
         hist_s = "2-second history waypoints " + (format_trajectory(hist) if hist else "none")
-    return (f"speed {_f(ego['speed_mps'])} m/s, acceleration {_f(ego['acceleration_mps2'])} m/s^2, "
-            f"yaw rate {_f(ego['yaw_rate_radps'])} rad/s, {hist_s}, "
-            f"mission goal: {MISSION_TEXT.get(ego['mission_goal'], ego['mission_goal'])}")
+    return f"{state}, {hist_s}, {mission}"
 
 
 def _cls(o: dict) -> str:
