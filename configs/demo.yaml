@@ -1,20 +1,21 @@
 # The demo recipe profile (what `llavida train --preset tiny` uses), as a file to copy and edit.
 # tests/test_training_config.py keeps it equal to the built-in profile (llavida_core/config.py);
 # regenerate with: python -c "from llavida_core.config import export_profile; print(export_profile('demo'), end='')"
-# Sized for 2 CPU cores: 60 synthetic scenes, the front view, schema_first, direct cm_fixed answers with the
-# ego history and velocity in the same fixed-width cm steps, the brief instruction, at most 2 objects in the
-# prompt, batch 4 x 1600 steps at an lr that lets a randomly initialised model learn, TPO on parsed pairs with
-# an SFT term, token caps.
+# Sized for 2 CPU cores: 120 synthetic scenes (only the front camera drawn), the front view, schema_first,
+# direct cm_fixed answers with the ego history and velocity in the same fixed-width cm steps, the brief
+# instruction, at most 2 objects in the prompt, batch 4 x 1600 steps at an lr that lets a randomly initialised
+# model learn, TPO on parsed pairs with an SFT term, token caps.
 # The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
 profile: demo
 data:
   version: v1.0-trainval
   synthetic:
-    scenes: 60
+    scenes: 120
     density: 6
     image_size:
     - 112
     - 63
+    render: front
   options:
     layout: schema_first
     views: front

@@ -26,6 +26,7 @@ class BackboneOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     dtype: str = "float32"
+    save_dtype: str = "auto"  # dtype of saved models; auto: the --model checkpoint's own (presets: as trained)
     trust_remote_code: bool = False  # never on by default (security)
     tiler: str = "anyres_2x2_pool2"
 
@@ -86,7 +87,12 @@ class LoadedBackbone(abc.ABC):
     def collate(self, items: list[Encoded], *, padding_side: str = "right") -> dict[str, Any]:
         """Pad encoded samples into one batch (``labels``/``span_ids`` included when present)."""
 
-    def save(self, directory) -> None:
+    def save(self, directory, *, dtype: str | None = None) -> None:
+        """Write model and processor to ``directory``; ``dtype`` (e.g. ``"bfloat16"``) casts the saved weights."""
+        if dtype is not None:
+            from llavida_core.errors import UserError
+
+            raise UserError(f"backbone {self.spec.name} cannot save in another dtype (save_dtype {dtype!r})")
         self.model.save_pretrained(directory)
         self.processor.save_pretrained(directory)
 
@@ -108,9 +114,16 @@ class Backbone(abc.ABC):
     def inspect(self) -> dict:
         """Build the real architecture on the meta device; report parameters and token counts."""
 
+    def check_source(self, source: str) -> str:
+        """Check a model source before any stage runs (UserError, one line); returns it as it should be stored
+        (an absolute path for a local directory). The default accepts any source."""
+        return source
+
     @abc.abstractmethod
-    def load(self, source: str, options: BackboneOptions | None = None) -> LoadedBackbone:
-        """Load model + processor from a local directory or hub id (offline-safe, one clear error)."""
+    def load(self, source: str, options: BackboneOptions | None = None, *,
+             quantization: str | None = None) -> LoadedBackbone:
+        """Load model + processor from a local directory or hub id (offline-safe, one clear error);
+        ``quantization="nf4"`` loads the weights in 4 bits (QLoRA)."""
 
     @abc.abstractmethod
     def preset(self, name: str, *, seed: int = 0, options: BackboneOptions | None = None) -> LoadedBackbone:

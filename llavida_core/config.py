@@ -31,6 +31,7 @@ class SyntheticConfig(_Strict):
     density: int = Field(12, ge=0)  # agents near the ego per keyframe
     image_size: tuple[int, int] = (320, 180)  # camera JPEG width, height
     seed: int = 0
+    render: Literal["all", "front"] = "all"  # front: only CAM_FRONT is drawn, the others are blank
 
 
 class DataConfig(_Strict):
@@ -49,6 +50,11 @@ class LoraConfig(_Strict):
     target: str | None = None  # regex of module names; None = the backbone's ``module_keys.lora_target``
 
 
+# transformers' report_to integrations (transformers.integrations.INTEGRATION_TO_CALLBACK, 5.27).
+REPORTERS = Literal["azure_ml", "clearml", "codecarbon", "comet_ml", "dagshub", "dvclive", "flyte", "kubeflow",
+                    "mlflow", "neptune", "swanlab", "tensorboard", "trackio", "wandb"]
+
+
 class TrainCommon(_Strict):
     """What SFT and TPO share: optimisation, batching, checkpoints."""
 
@@ -65,7 +71,8 @@ class TrainCommon(_Strict):
     # The paper's effective batch (1 per device x 4 GPUs); gradient accumulation makes up the rest,
     # so the same config gives the same optimisation on 1 process or on 4.
     global_batch: int = Field(4, ge=1)
-    finetune: Literal["full", "lora"] = "full"
+    # qlora: LoRA on the --model checkpoint loaded in 4 bits (bitsandbytes NF4; SFT only, needs CUDA)
+    finetune: Literal["full", "lora", "qlora"] = "full"
     lora: LoraConfig = LoraConfig()
     freeze_vision: bool = False
     freeze_projector: bool = False
@@ -74,6 +81,10 @@ class TrainCommon(_Strict):
     save_total_limit: int = Field(3, ge=1)
     logging_steps: int = Field(10, ge=1)
     bf16: Literal["auto", True, False] = "auto"  # auto: on where the hardware has it, off on CPU
+    # auto: on for a full fine-tune on CUDA, off on CPU and for LoRA (trl_seam.gradient_checkpointing)
+    gradient_checkpointing: Literal["auto", True, False] = "auto"
+    # Loggers of the Trainer (transformers' report_to names: tensorboard, wandb, mlflow, ...); [] = none.
+    report_to: list[REPORTERS] = []
 
 
 class SFTConfig(TrainCommon):
@@ -81,6 +92,7 @@ class SFTConfig(TrainCommon):
     # The TPO reference is "the best SFT checkpoint" (§3.4): by val L2 when a val split exists, else the last.
     select: Literal["val_l2", "last"] = "val_l2"
     select_max_samples: int | None = Field(None, ge=1)  # val samples used to rank checkpoints; None = all
+    select_subset: Literal["first", "spread"] = "first"  # which select_max_samples (as eval.subset)
 
 
 class TPOConfig(TrainCommon):
@@ -113,6 +125,8 @@ class TPOConfig(TrainCommon):
 
     @model_validator(mode="after")
     def _vision(self):
+        if self.finetune == "qlora":
+            raise ValueError("tpo.finetune qlora is not supported (the SFT model is the reference); use lora")
         if self.freeze_vision is False and self.lr_vision == 0:
             raise ValueError("tpo.freeze_vision is false but tpo.lr_vision is 0")
         return self
@@ -123,6 +137,8 @@ class EvalConfig(_Strict):
     max_new_tokens: int = Field(1024, ge=8)
     batch_size: int = Field(8, ge=1)
     max_samples: int | None = Field(None, ge=1)
+    # Which max_samples: the first N in record order (scene by scene), or N spread evenly over the split.
+    subset: Literal["first", "spread"] = "first"
     baselines: list[str] = ["constant-velocity", "constant-velocity-yaw", "ego-mlp"]
     # Prefill the assistant turn with the direct-output trigger ("### Correct action:").
     direct_prefill: bool = False
@@ -167,8 +183,10 @@ PROFILES: dict[str, dict] = {
     "demo": {
         "data": {
             # v1.0-trainval: the mini split has only 10 scene names; 10 scenes (272 train samples) overfit.
+            # 120 scenes: with 60 the model learned each scene's speeds instead of copying the velocity
+            # (seed 1 missed it); only the front camera is drawn (the others are never read).
             "version": "v1.0-trainval",
-            "synthetic": {"scenes": 60, "density": 6, "image_size": [112, 63]},
+            "synthetic": {"scenes": 120, "density": 6, "image_size": [112, 63], "render": "front"},
             "options": {"layout": "schema_first", "views": "front", "direct_ratio": 1.0, "max_objects": 2,
                         "answer_format": "cm_fixed", "history_format": "cm_fixed", "instruction": "brief"},
         },
@@ -286,10 +304,10 @@ PROFILE_HEADER = """\
 # The demo recipe profile (what `llavida train --preset tiny` uses), as a file to copy and edit.
 # tests/test_training_config.py keeps it equal to the built-in profile (llavida_core/config.py);
 # regenerate with: python -c "from llavida_core.config import export_profile; print(export_profile('demo'), end='')"
-# Sized for 2 CPU cores: 60 synthetic scenes, the front view, schema_first, direct cm_fixed answers with the
-# ego history and velocity in the same fixed-width cm steps, the brief instruction, at most 2 objects in the
-# prompt, batch 4 x 1600 steps at an lr that lets a randomly initialised model learn, TPO on parsed pairs with
-# an SFT term, token caps.
+# Sized for 2 CPU cores: 120 synthetic scenes (only the front camera drawn), the front view, schema_first,
+# direct cm_fixed answers with the ego history and velocity in the same fixed-width cm steps, the brief
+# instruction, at most 2 objects in the prompt, batch 4 x 1600 steps at an lr that lets a randomly initialised
+# model learn, TPO on parsed pairs with an SFT term, token caps.
 # The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
 """
 

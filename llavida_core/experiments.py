@@ -110,12 +110,13 @@ def _resolve(*, backbone, preset, model, seed, data, config_file, profile) -> Ru
 
 def check_config(cfg: RunConfig, registry) -> None:
     """What ``llavida train`` checks before it starts, for one run (UserError, exit 2)."""
-    from llavida_core.commands.train_cmd import _check_model
+    from llavida_core.training.stages import check_finetune, check_model_source, check_reporters
 
     if cfg.preset is None and cfg.model is None:
         raise UserError("give --preset test|tiny or a model path (--models NAME=PATH / --model PATH)")
-    _check_model(cfg.model)
-    registry.backbone(cfg.backbone)
+    check_model_source(cfg, registry.backbone(cfg.backbone))
+    check_reporters(cfg)
+    check_finetune(cfg)
     registry.reward(cfg.tpo.reward)
     if cfg.data.dataroot is not None and not Path(cfg.data.dataroot).is_dir():
         raise UserError(f"--dataroot not found: {cfg.data.dataroot}")

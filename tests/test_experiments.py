@@ -271,7 +271,7 @@ def test_label_side_ablations_of_direct_only_data_are_flagged():
     (["compare", "--backbones", "qwen25vl", "--preset", "huge"], "--preset must be test or tiny"),
     (["compare", "--backbones", "qwen25vl", "--preset", "test", "--models", "qwen25vl=x/y"], "not both"),
     (["compare", "--models", "qwen25vl"], "expected NAME=PATH"),
-    (["compare", "--models", "qwen25vl=/does/not/exist"], "model path not found"),
+    (["compare", "--models", "qwen25vl=/does/not/exist"], "model directory not found"),
     (["compare", "--backbones", "qwen25vl,internvl", "--models", "qwen25vl=/tmp"], "no model for backbone 'internvl'"),
     (["compare", "--backbones", "qwen25vl"], "--preset"),
     (["compare", "--backbones", "qwen25vl", "--preset", "test", "--stages", "sft,x"], "'x'"),

@@ -230,9 +230,10 @@ def test_save_load_round_trip(loaded, backbone, tmp_path):
     assert torch.equal(a.inputs["pixel_values"], b.inputs["pixel_values"])
     with torch.no_grad():
         torch.testing.assert_close(loaded.model(**a.inputs).logits, again.model(**b.inputs).logits, rtol=0, atol=0)
-    # The Auto classes resolve the saved preset to the pooled classes (trl reloads references this way).
-    assert type(AutoModelForImageTextToText.from_pretrained(tmp_path)).__name__ == type(loaded.model).__name__
-    assert type(AutoProcessor.from_pretrained(tmp_path)).__name__ == type(loaded.processor).__name__
+    # Saved as a stock llava_next checkpoint: plain transformers' Auto classes give the stock classes
+    # (llavida's load above gives the pooled ones back from the saved stride).
+    assert type(AutoModelForImageTextToText.from_pretrained(tmp_path)).__name__ == "LlavaNextForConditionalGeneration"
+    assert type(AutoProcessor.from_pretrained(tmp_path)).__name__ == "LlavaNextProcessor"
 
 
 def test_load_converts_a_stock_llava_next_checkpoint(loaded, backbone, tmp_path):

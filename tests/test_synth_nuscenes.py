@@ -233,3 +233,26 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path):
     synthesize(tmp_path / "a", seed=1, **kwargs)
     assert digest(tmp_path / "a") == digest(tmp_path / "b")
     assert not list((tmp_path / "a").glob(".*"))
+
+
+def test_render_front_draws_the_front_camera_only(tmp_path):
+    """Other cameras get one blank image each; the front images and every table are the full render's."""
+    kwargs = {"scenes": 2, "version": VERSION, "density": 6, "image_size": (64, 36), "seed": 1}
+    synthesize(tmp_path / "all", **kwargs)
+    synthesize(tmp_path / "front", render_cameras=("CAM_FRONT",), **kwargs)
+    full = sorted(p.relative_to(tmp_path / "all") for p in (tmp_path / "all" / "samples").rglob("*.jpg"))
+    assert full == sorted(p.relative_to(tmp_path / "front") for p in (tmp_path / "front" / "samples").rglob("*.jpg"))
+    for rel in full:
+        drawn, got = (tmp_path / "all" / rel).read_bytes(), (tmp_path / "front" / rel).read_bytes()
+        if "CAM_FRONT__" in rel.name:
+            assert drawn == got
+        else:
+            assert Image.open(tmp_path / "front" / rel).size == (64, 36)
+            assert got != drawn
+    blanks = {(tmp_path / "front" / r).read_bytes() for r in full if "CAM_FRONT__" not in r.name}
+    assert len(blanks) == 1
+    for table in TABLE_NAMES:
+        assert (tmp_path / "all" / VERSION / f"{table}.json").read_bytes() == \
+            (tmp_path / "front" / VERSION / f"{table}.json").read_bytes()
+    with pytest.raises(Exception, match="unknown camera 'CAM_TOP'"):
+        synthesize(tmp_path / "bad", render_cameras=("CAM_TOP",), **kwargs)

@@ -137,28 +137,34 @@ def test_two_process_cpu_sft_matches_one_process(run_dir, tmp_path):
         assert torch.allclose(a[key], b[key], atol=1e-5, rtol=1e-4), key
 
 
-def test_tpo_trains_on_pairs_with_vision_frozen(run_dir, tmp_path):
-    """Hand-made pairs (GT answer vs a shifted one): the language model moves, the vision tower does not."""
+def _hand_made_pairs(dest: Path, n: int = 4) -> None:
+    """RUN/pairs/pairs.jsonl with the GT answer as y+ and a 3 m shifted one as y- (the test preset's untrained
+    SFT model samples no parsed pair)."""
     import numpy as np
 
     from llavida_core.answer import format_answer, parse_answer
     from llavida_core.training.data import DatasetDir, load_samples
     from llavida_core.training.pairs import write_pairs
-    from llavida_core.training.pipeline import Pipeline
-    from llavida_core.training.stages import Runtime
-    from llavida_core.training.tpo import run_tpo
 
-    dest = _copy_built(run_dir, tmp_path / "run")
-    shutil.copytree(run_dir / "sft", dest / "sft")
-    samples = load_samples(DatasetDir(dest / "dataset"), "train")[:4]
     rows = []
-    for s in samples:
+    for s in load_samples(DatasetDir(dest / "dataset"), "train")[:n]:
         gt = parse_answer(s.answer)
         rows.append({"sample_token": s.token, "prompt": s.messages, "images": s.image_paths, "chosen": s.answer,
                      "rejected": format_answer(gt.trajectory + np.array([3.0, 0.0]), gt.meta_actions, direct=True),
                      "chosen_d": 0.0, "rejected_d": 3.0, "k": 2, "num_parsed": 2, "seed": 0})
     (dest / "pairs").mkdir()
     write_pairs(dest / "pairs" / "pairs.jsonl", rows)
+
+
+def test_tpo_trains_on_pairs_with_vision_frozen(run_dir, tmp_path):
+    """Hand-made pairs (GT answer vs a shifted one): the language model moves, the vision tower does not."""
+    from llavida_core.training.pipeline import Pipeline
+    from llavida_core.training.stages import Runtime
+    from llavida_core.training.tpo import run_tpo
+
+    dest = _copy_built(run_dir, tmp_path / "run")
+    shutil.copytree(run_dir / "sft", dest / "sft")
+    _hand_made_pairs(dest)
     cfg = resolve(overrides={"backbone": "qwen25vl", "preset": "test"})
     pipe = Pipeline(dest, cfg, {})
     pipe.ctx.state["runtime"] = Runtime(pipe.ctx, load_registry())
@@ -181,11 +187,12 @@ def test_tpo_trains_on_pairs_with_vision_frozen(run_dir, tmp_path):
 
 @pytest.mark.parametrize("argv, needle", [
     (["--backbone", "nope", "--preset", "test"], "unknown backbone 'nope'"),
-    (["--backbone", "qwen25vl", "--model", "/does/not/exist"], "model path not found"),
+    (["--backbone", "qwen25vl", "--model", "/does/not/exist"], "model directory not found"),
     (["--backbone", "qwen25vl"], "--preset"),
     (["--backbone", "qwen25vl", "--preset", "test", "--model", "x/y"], "not both"),
     (["--backbone", "qwen25vl", "--preset", "test", "--stages", "sft,foo"], "'foo'"),
     (["--backbone", "qwen25vl", "--preset", "test", "--dataroot", "/no/such/root"], "--dataroot not found"),
+    (["--backbone", "qwen25vl", "--preset", "test", "--report-to", "tensorbored"], "sft.report_to.0"),
 ])
 def test_bad_input_is_one_line_exit_2(argv, needle, capsys, tmp_path):
     code, err = _exit_code(["train", *argv, "--output", str(tmp_path / "r")], capsys)
@@ -231,3 +238,44 @@ def test_eval_perception_bevformer_builds_an_evaluation_variant(run_dir, tmp_pat
     code, err = _exit_code(["train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(tmp_path / "x"),
                             "--detections", str(det)], capsys)
     assert code == 2 and "--eval-perception" in err
+
+
+def _event_tags(root: Path) -> set[str]:
+    """Scalar tags in the TensorBoard event files under ``root`` (TFRecord framing, tensorboardX's proto)."""
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event
+
+    tags = set()
+    for path in root.rglob("events.out.tfevents.*"):
+        data = path.read_bytes()
+        pos = 0
+        while pos + 12 <= len(data):
+            (length,) = struct.unpack("<Q", data[pos:pos + 8])
+            event = Event.FromString(data[pos + 12:pos + 12 + length])
+            tags.update(v.tag for v in event.summary.value)
+            pos += 12 + length + 4
+    return tags
+
+
+def test_report_to_tensorboard_logs_the_loss_parts_and_tpo_margins(run_dir, tmp_path, capsys):
+    dest = tmp_path / "run"
+    dest.mkdir()
+    shutil.copytree(run_dir / "dataset", dest / "dataset")
+    argv = ["train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(dest)]
+    code, _ = _exit_code([*argv, "--stages", "build,sft", "--report-to", "tensorboard"], capsys)
+    assert code in (0, None)
+    from llavida_core.training.pipeline import config_digest
+
+    _hand_made_pairs(dest)
+    cfg = resolve(overrides={"backbone": "qwen25vl", "preset": "test"})
+    (dest / "pairs" / "COMPLETE").write_text(json.dumps({"stage": "pairs", "config": config_digest(cfg, "pairs")}))
+    code, _ = _exit_code([*argv, "--stages", "build,sft,pairs,tpo", "--report-to", "tensorboard"], capsys)
+    assert code in (0, None)
+    sft = _event_tags(dest / "sft" / "trainer")
+    assert {"train/loss", "train/loss_trajectory", "train/loss_meta_action", "train/learning_rate"} <= sft
+    tpo = _event_tags(dest / "tpo" / "trainer")
+    assert {"train/loss", "train/reward_accuracy", "train/margin"} <= tpo
+    # Loggers only watch a run: the same run without them is the same run (its stages are skipped).
+    code, err = _exit_code([*argv, "--stages", "build,sft,pairs,tpo"], capsys)
+    assert code in (0, None) and "[sft] complete, skipped" in err and "[tpo] complete, skipped" in err

@@ -76,3 +76,36 @@ def test_parse_stages():
     assert parse_stages("eval, sft") == ["sft", "eval"]
     with pytest.raises(UserError, match="'dpo'"):
         parse_stages("sft,dpo")
+
+
+def test_digests_ignore_watch_only_keys_and_fields_at_their_default():
+    from llavida_core.training.pipeline import _without_defaults, config_digest
+
+    base = resolve(overrides={"backbone": "qwen25vl", "preset": "test"})
+    logged = resolve(overrides={"backbone": "qwen25vl", "preset": "test", "sft": {"report_to": ["tensorboard"]}})
+    other = resolve(overrides={"backbone": "qwen25vl", "preset": "test", "sft": {"lr_llm": 1e-2}})
+    assert config_digest(base, "sft") == config_digest(logged, "sft")
+    assert config_digest(base, "sft") != config_digest(other, "sft")
+    # A field at its default value is left out, so a key added in a later version at its default keeps
+    # the digests of stages written before it existed.
+    assert _without_defaults({"a": 1, "b": {"c": 2, "d": 3}, "e": 5}, {"a": 1, "b": {"c": 2, "d": 4}}) == \
+        {"b": {"d": 3}, "e": 5}
+
+
+def test_spread_subset_takes_samples_over_the_whole_split(tmp_path):
+    from llavida_core.training.pipeline import Context
+    from llavida_core.training.stages import Runtime
+
+    class Split:
+        def has_split(self, split):
+            return True
+
+    from llavida_core.plugins import load_registry
+
+    rt = Runtime(Context(config=resolve(overrides={"backbone": "qwen25vl", "preset": "test"}), run_dir=tmp_path),
+                 load_registry())
+    rt._dataset = Split()
+    rt._samples[("val", False)] = list(range(100))
+    assert rt.samples("val", 4) == [0, 1, 2, 3]
+    assert rt.samples("val", 4, subset="spread") == [0, 25, 50, 75]
+    assert rt.samples("val", 200, subset="spread") == list(range(100))

@@ -168,3 +168,75 @@ def test_last_checkpoint_skips_checkpoints_a_kill_cut_short(tmp_path, capsys):
     (stale / "trainer_state.json").write_text(json.dumps({"global_step": 6}))
     assert "does not match" in checkpoint_problem(stale)
     assert checkpoint_problem(tmp_path / "checkpoint-2") is None
+
+
+def _vlm_grads(loaded, batch, *, checkpointing: bool, args=None) -> dict:
+    model = loaded.model
+    if checkpointing:  # exactly as the Trainer enables it from the arguments
+        model.activation_checkpointing_enable(activation_checkpointing_kwargs=dict(args.activation_checkpointing_kwargs))
+    else:
+        model.activation_checkpointing_disable()
+    model.train()
+    model.zero_grad()
+    out = model(**{k: v for k, v in batch.items() if k not in ("labels", "span_ids")})
+    weighted_loss(out.logits, batch["labels"], span_weights(batch["span_ids"], batch["labels"], 1.2)).backward()
+    return {n: p.grad.clone() for n, p in model.named_parameters() if p.requires_grad and p.grad is not None}
+
+
+@pytest.mark.parametrize("finetune", ["full", "lora"])
+def test_gradient_checkpointing_gives_the_same_gradients(tmp_path, finetune):
+    """Vision tower included (full), adapters (LoRA): on/off gradients agree."""
+    import tests.conformance as conf
+    from llavida_core.plugins import load_registry
+    from llavida_core.training.sft import prepare_model
+
+    backbone = load_registry().backbone("qwen25vl")
+    loaded = backbone.preset("test", options={"dtype": "float64"})
+    loaded.model.double()
+    cfg = SFTConfig(finetune=finetune, gradient_checkpointing=True, lora={"dropout": 0.0})
+    prepare_model(loaded, backbone.module_keys, cfg)
+    args = training_arguments(cfg, tmp_path, seed=0)
+    assert args.activation_checkpointing is True
+    batch = loaded.collate([loaded.encode(*conf.sample(2)), loaded.encode(*conf.sample(1, direct=True, seed=1))])
+    off = _vlm_grads(loaded, batch, checkpointing=False)
+    on = _vlm_grads(loaded, batch, checkpointing=True, args=args)
+    assert off.keys() == on.keys() and off
+    if finetune == "full":
+        assert any(n.startswith("model.visual.blocks.") for n in on)  # the tower runs checkpointed too
+    else:
+        assert all("lora_" in n for n in on)
+    for name in off:
+        assert torch.allclose(off[name], on[name], atol=1e-10, rtol=1e-7), name
+
+
+def test_gradient_checkpointing_auto_is_off_on_cpu_and_for_lora():
+    from llavida_core.training.trl_seam import gradient_checkpointing
+
+    assert gradient_checkpointing(SFTConfig(), cuda=True) is True
+    assert gradient_checkpointing(SFTConfig(), cuda=False) is False
+    assert gradient_checkpointing(SFTConfig(finetune="lora"), cuda=True) is False
+    assert gradient_checkpointing(SFTConfig(gradient_checkpointing=True), cuda=False) is True
+    assert gradient_checkpointing(SFTConfig(gradient_checkpointing=False), cuda=True) is False
+
+
+def test_sft_trainer_logs_each_span_loss(tmp_path):
+    """The logged loss_<span> values are the mean nll per token of each span (here before the one update)."""
+    from llavida_core.training.loss import span_nll_means
+
+    model = tiny_lm()
+    item = batch(3, t=16)
+    item["span_ids"][0, 6:] = torch.tensor([2, 2, 3, 3, 4, 4, 4, 1, 2, 4])
+    item["labels"] = torch.where(item["span_ids"] == 0, -100, item["input_ids"])
+    item["loss_weights"] = span_weights(item["span_ids"], item["labels"], 1.2)
+    model.eval()
+    with torch.no_grad():
+        want = span_nll_means(model(input_ids=item["input_ids"]).logits, item["labels"], item["span_ids"])
+    conf = SFTConfig(per_device_batch=1, global_batch=1, max_steps=1, logging_steps=1, lr_llm=1e-3)
+    trainer = make_trainer("sft", model=model, args=training_arguments(conf, tmp_path, seed=0, disable_tqdm=True),
+                           dataset=[item], collator=lambda items: items[0], module_keys=KEYS,
+                           lr_parts={"lr_llm": 1e-3, "lr_vision": 1e-3, "lr_projector": None})
+    trainer.train()
+    logged = next(e for e in trainer.state.log_history if "loss" in e)
+    assert set(want) == {"reasoning", "meta_action", "trajectory", "other"}
+    for name, value in want.items():
+        assert logged[f"loss_{name}"] == pytest.approx(value, rel=1e-4), name

@@ -24,6 +24,7 @@ from llavida_core.backbone import PRESETS, Backbone, BackboneOptions, Encoded, L
 from llavida_core.backbones import encoding
 from llavida_core.backbones.loading import (
     build_on_meta,
+    check_model_files,
     count_parameters,
     hub_error,
     resolve_source,
@@ -31,7 +32,7 @@ from llavida_core.backbones.loading import (
 )
 from llavida_core.backbones.pooling import resolve_tiler
 from llavida_core.errors import UserError
-from llavida_core.io import read_json
+from llavida_core.io import read_json, write_json
 from llavida_core.template import ChatTemplate
 
 NUSCENES_IMAGE_HW = (900, 1600)  # nuScenes camera images, height x width
@@ -82,9 +83,25 @@ class HFLoadedBackbone(LoadedBackbone):
         new = out[:, batch["input_ids"].shape[1]:]
         return self.tokenizer.batch_decode(new, skip_special_tokens=True)
 
-    def save(self, directory) -> None:
-        self.model.save_pretrained(directory)
+    def save(self, directory, *, dtype: str | None = None) -> None:
+        """``save_pretrained`` of model and processor; ``dtype`` casts the saved weights (the model is not
+        touched), then the backbone makes the files loadable by plain transformers (:meth:`HFBackbone.after_save`)."""
+        import torch
+
+        state_dict = None
+        if dtype is not None:
+            target = getattr(torch, dtype, None)
+            if not isinstance(target, torch.dtype):
+                raise UserError(f"backbone {self.spec.name} option save_dtype: unknown torch dtype {dtype!r}")
+            state_dict = {k: v.to(target) if v.is_floating_point() else v for k, v in self.model.state_dict().items()}
+        self.model.save_pretrained(directory, state_dict=state_dict)
+        if dtype is not None:  # save_pretrained writes the model's own dtype; say what the weights are
+            config = read_json(Path(directory) / "config.json", "model config")
+            for part in [config] + [v for v in config.values() if isinstance(v, dict) and "dtype" in v]:
+                part["dtype"] = dtype
+            write_json(Path(directory) / "config.json", config)
         self.processor.save_pretrained(directory)
+        self.spec.after_save(Path(directory))
 
 
 class HFBackbone(Backbone):
@@ -128,6 +145,9 @@ class HFBackbone(Backbone):
         """Apply load options to a loaded processor (e.g. resolution budgets). Returns it."""
         return processor
 
+    def after_save(self, directory: Path) -> None:
+        """Rewrite saved files so plain transformers loads them (a custom model type back to the stock one)."""
+
     # ------------------------------------------------------------ shared
     def real_config(self) -> dict:
         return vendored_config(self.config_package, self.config_file)
@@ -146,26 +166,40 @@ class HFBackbone(Backbone):
                                 f"{first['msg']}") from None
         return options
 
-    def load(self, source: str, options: BackboneOptions | dict | None = None) -> HFLoadedBackbone:
+    def load(self, source: str, options: BackboneOptions | dict | None = None, *,
+             quantization: str | None = None) -> HFLoadedBackbone:
+        """``quantization="nf4"``: the weights in 4 bits (bitsandbytes, for QLoRA; needs CUDA)."""
         options = self.parse_options(options)
         resolve_tiler(options.tiler)
         path, kwargs = resolve_source(source)  # before the heavy imports: a bad path fails in milliseconds
 
         import torch
+        from safetensors import SafetensorError
         from transformers import AutoProcessor
 
         self.check_model_type(path)
+        if Path(path).is_dir():
+            check_model_files(Path(path))
         dtype = getattr(torch, options.dtype, None)
         if not isinstance(dtype, torch.dtype):
             raise UserError(f"backbone {self.name} option dtype: unknown torch dtype {options.dtype!r}")
+        if quantization == "nf4":
+            from transformers import BitsAndBytesConfig
+
+            kwargs["quantization_config"] = BitsAndBytesConfig(
+                load_in_4bit=True, bnb_4bit_quant_type="nf4", bnb_4bit_use_double_quant=True,
+                bnb_4bit_compute_dtype=torch.bfloat16)
+        elif quantization is not None:
+            raise UserError(f"backbone {self.name}: unknown quantization {quantization!r} (known: nf4)")
         try:
             model = self.model_class().from_pretrained(path, dtype=dtype, trust_remote_code=options.trust_remote_code,
                                                        **kwargs)
             processor = AutoProcessor.from_pretrained(path, trust_remote_code=options.trust_remote_code, **kwargs)
-        except (OSError, ValueError) as err:
+        except (OSError, ValueError, SafetensorError) as err:
             if isinstance(err, OSError) and kwargs.get("local_files_only") and not Path(path).is_dir():
                 raise hub_error(source, err) from None
-            raise UserError(f"could not load {source}: {str(err).strip().splitlines()[0]}") from None
+            lines = str(err).strip().splitlines() or [type(err).__name__]
+            raise UserError(f"could not load {source}: {lines[0]}") from None
         model.eval()
         return self.loaded_class(self, model, self.prepare_processor(processor, options), options)
 
@@ -173,11 +207,25 @@ class HFBackbone(Backbone):
         """``model_type`` values of checkpoints this backbone loads: the real one and its model class's."""
         return {self.real_config()["model_type"], self.model_class().config_class.model_type}
 
+    def check_source(self, source: str) -> str:
+        """Check a model source before any stage runs (UserError, one line); returns it, absolute if local.
+
+        A local directory must be a checkpoint of this backbone with readable weights, a tokenizer and a
+        processor; a hub id must be cached or the hub reachable (:func:`resolve_source`).
+        """
+        path, _ = resolve_source(source)
+        if not Path(path).is_dir():
+            return path
+        self.check_model_type(path)
+        check_model_files(Path(path))
+        return str(Path(path).resolve())
+
     def check_model_type(self, path: str) -> None:
         config = Path(path) / "config.json"
         if not config.is_file():
             return  # a hub id: transformers reads it
-        model_type = read_json(config, "model config").get("model_type")
+        data = read_json(config, "model config")
+        model_type = data.get("model_type") if isinstance(data, dict) else None
         if model_type not in self.model_types():
             raise UserError(f"{config}: model_type {model_type!r} is not a checkpoint of backbone {self.name} "
                             f"(expected {' or '.join(sorted(map(repr, self.model_types())))})")

@@ -8,6 +8,7 @@ from importlib import resources
 from pathlib import Path
 
 from llavida_core.errors import UserError
+from llavida_core.io import read_json
 
 
 def _offline() -> bool:
@@ -100,3 +101,71 @@ def count_parameters(model) -> int:
             seen.add(id(p))
             total += p.numel()
     return total
+
+
+WEIGHT_FILES = ("model.safetensors.index.json", "model.safetensors", "pytorch_model.bin.index.json",
+                "pytorch_model.bin")
+TOKENIZER_FILES = ("tokenizer.json", "tokenizer.model", "tokenizer_config.json", "vocab.json")
+PROCESSOR_FILES = ("processor_config.json", "preprocessor_config.json")
+
+
+def check_model_files(path: Path) -> None:
+    """A local model directory has readable weights, a tokenizer and a processor (UserError naming the file).
+
+    Cheap: safetensors files are checked by their header and length, not read; what ``from_pretrained``
+    would only find after the build stage (hours on trainval) fails here in milliseconds.
+    """
+    path = Path(path)
+    found = next((name for name in WEIGHT_FILES if (path / name).is_file()), None)
+    if found is None:
+        raise UserError(f"{path}: no model weights (expected one of {', '.join(WEIGHT_FILES)})")
+    if found.endswith(".index.json"):
+        index = read_json(path / found, "weight index")
+        weight_map = index.get("weight_map") if isinstance(index, dict) else None
+        if not isinstance(weight_map, dict) or not weight_map:
+            raise UserError(f"{path / found}: no weight_map")
+        shards = sorted(set(map(str, weight_map.values())))
+        for shard in shards:
+            shard_path = (path / shard).resolve()
+            if shard_path.parent != path.resolve():
+                raise UserError(f"{path / found}: shard {shard!r} is outside the model directory")
+            if not shard_path.is_file():
+                raise UserError(f"{path / found}: shard {shard} is missing")
+            if shard.endswith(".safetensors"):
+                check_safetensors(shard_path)
+    elif found.endswith(".safetensors"):
+        check_safetensors(path / found)
+    if not any((path / name).is_file() for name in TOKENIZER_FILES):
+        raise UserError(f"{path}: no tokenizer (expected one of {', '.join(TOKENIZER_FILES)})")
+    if not any((path / name).is_file() for name in PROCESSOR_FILES):
+        raise UserError(f"{path}: no processor (expected one of {', '.join(PROCESSOR_FILES)})")
+
+
+def check_safetensors(path: Path) -> None:
+    """The file is a whole safetensors file: its header parses and its length is what the header says."""
+    import struct
+
+    size = path.stat().st_size
+    try:
+        with open(path, "rb") as f:
+            head = f.read(8)
+            n = struct.unpack("<Q", head)[0] if len(head) == 8 else -1
+            if not 0 < n <= min(size - 8, 100 * 2**20):
+                raise ValueError("bad header length")
+            header = json.loads(f.read(n))
+        ends = [int(t["data_offsets"][1]) for k, t in header.items() if k != "__metadata__"]
+    except (OSError, ValueError, TypeError, KeyError, IndexError, AttributeError):
+        raise UserError(f"{path}: not a readable safetensors file (corrupt or truncated)") from None
+    if 8 + n + max(ends, default=0) != size:
+        raise UserError(f"{path}: truncated or corrupt safetensors file ({size} bytes, the header describes "
+                        f"{8 + n + max(ends, default=0)})")
+
+
+def checkpoint_dtype(source: str) -> str | None:
+    """The dtype a local checkpoint's ``config.json`` declares (``dtype``, or the legacy ``torch_dtype``)."""
+    config = Path(source).expanduser() / "config.json"
+    if not config.is_file():
+        return None
+    data = read_json(config, "model config")
+    dtype = (data.get("dtype") or data.get("torch_dtype")) if isinstance(data, dict) else None
+    return dtype if isinstance(dtype, str) else None

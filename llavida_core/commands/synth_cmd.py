@@ -24,6 +24,8 @@ def register(app: typer.Typer) -> None:
         no_images: Annotated[bool, typer.Option(
             "--no-images", help="Tables, CAN bus and map only: no JPEG, no LIDAR_TOP file.")] = False,
         jpeg_quality: Annotated[int, typer.Option("--jpeg-quality", help="JPEG quality 1..95.")] = 50,
+        render: Annotated[str, typer.Option(
+            "--render", help="all | front: draw only CAM_FRONT, the other cameras get a blank image.")] = "all",
         as_json: Annotated[bool, typer.Option("--json", help="Print the full summary as JSON.")] = False,
     ):
         """Write a synthetic nuScenes dataset that the nuscenes-devkit loads (tables, images, CAN bus)."""
@@ -34,8 +36,11 @@ def register(app: typer.Typer) -> None:
             size = parse_image_size(image_size)
         except ValueError:
             raise UserError(f"--image-size must look like 320x180 (16x9 .. 1600x900), got {image_size!r}") from None
+        if render not in ("all", "front"):
+            raise UserError(f"--render must be all or front, not {render!r}")
         summary = synthesize(output, scenes=scenes, version=version, seed=seed, density=density,
-                             image_size=size, images=not no_images, jpeg_quality=jpeg_quality, progress=True)
+                             image_size=size, images=not no_images, jpeg_quality=jpeg_quality, progress=True,
+                             render_cameras=("CAM_FRONT",) if render == "front" else None)
         if as_json:
             typer.echo(json.dumps(summary, indent=2))
             return

@@ -2,23 +2,12 @@
 
 from __future__ import annotations
 
-import re
 import sys
 from pathlib import Path
 
 import typer
 
 from llavida_core.errors import UserError
-
-HUB_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[\w.-]+")
-
-
-def _check_model(model: str | None) -> None:
-    if model is None or Path(model).expanduser().exists():
-        return
-    if HUB_ID.fullmatch(model) and not model.startswith("."):
-        return  # a hub id: the backbone's loader resolves it (offline-safe, one clear error)
-    raise UserError(f"--model: model path not found: {model}")
 
 
 def _default_output(backbone: str, preset: str | None, model: str | None, seed: int | None) -> Path:
@@ -49,18 +38,20 @@ def register(app: typer.Typer) -> None:
                                             "prompts, e.g. bevformer (training stays on gt)."),
         detections: Path = typer.Option(None, "--detections",  # noqa: B008
                                         help="Detection-submission JSON for --eval-perception bevformer."),
+        report_to: str = typer.Option(None, "--report-to", help="Loggers of SFT and TPO, comma-separated: "
+                                      "tensorboard, wandb, mlflow, ... or none (sets sft/tpo.report_to)."),
     ):
         """Run the LLaViDA recipe: dataset, SFT, TPO pairs, TPO, evaluation with baselines."""
         from llavida_core.cli import get_registry
         from llavida_core.config import resolve
         from llavida_core.training.pipeline import parse_stages
+        from llavida_core.training.stages import check_finetune, check_model_source, check_reporters
 
         if preset is not None and model is not None:
             raise UserError("give either --preset or --model, not both")
         names = parse_stages(stages)
         if preset is not None and preset not in ("test", "tiny"):
             raise UserError(f"--preset must be test or tiny, not {preset!r}")
-        _check_model(model)
         overrides: dict = {"backbone": backbone, "preset": preset, "model": model, "seed": seed}
         data: dict = {}
         if dataroot is not None:
@@ -76,14 +67,19 @@ def register(app: typer.Typer) -> None:
                 raise UserError(f"--detections not found: {detections}")
             source = f"{eval_perception}:{detections.resolve()}" if detections is not None else eval_perception
             overrides["eval"] = {"perception": source}
+        if report_to is not None:
+            loggers = [] if report_to.strip() == "none" else [n.strip() for n in report_to.split(",") if n.strip()]
+            overrides["sft"] = {"report_to": loggers}
+            overrides["tpo"] = {"report_to": loggers}
         cfg = resolve(file=config, overrides=overrides, profile=profile)
+        check_reporters(cfg)
+        check_finetune(cfg)
         if cfg.backbone is None:
             raise UserError("--backbone is required (or `backbone:` in --config)")
         if cfg.preset is None and cfg.model is None:
             raise UserError("give --preset test|tiny or --model PATH")
-        _check_model(cfg.model)
         registry = get_registry(ctx)
-        registry.backbone(cfg.backbone)  # unknown backbone: one line, exit 2
+        check_model_source(cfg, registry.backbone(cfg.backbone))  # unknown backbone: one line, exit 2
         registry.reward(cfg.tpo.reward)
         registry.perception(cfg.eval.perception.partition(":")[0])
         if cfg.data.dataroot is not None and not Path(cfg.data.dataroot).is_dir():

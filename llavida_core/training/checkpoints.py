@@ -19,14 +19,16 @@ MATCHED_OPTIONS = ("layout", "views", "ablations", "prompt_variant", "object_his
                    "history_format", "instruction")
 
 
-def save_model(loaded, directory, *, backbone: str, data_options: dict, stage: str, extra: dict | None = None):
+def save_model(loaded, directory, *, backbone: str, data_options: dict, stage: str, extra: dict | None = None,
+               dtype: str | None = None):
+    """Save a stage's model (``dtype``: cast the saved weights, None: as they are) with its training record."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     model = loaded.model
     if hasattr(model, "merge_and_unload"):  # a LoRA model: save merged full weights (loadable as is)
         model = model.merge_and_unload()
         loaded.model = model
-    loaded.save(directory)
+    loaded.save(directory, dtype=dtype)
     write_json(directory / TRAINING_FILE, {"backbone": backbone, "stage": stage,
                                            "data_options": data_options, **(extra or {})})
 

@@ -54,7 +54,7 @@ def run_eval(ctx) -> None:
     rt, cfg, work = ctx.state["runtime"], ctx.config, ctx.work
     split = cfg.eval.split
     dataset = rt.eval_dataset()
-    samples = rt.samples(split, limit=cfg.eval.max_samples, evaluation=True)
+    samples = rt.samples(split, limit=cfg.eval.max_samples, evaluation=True, subset=cfg.eval.subset)
     if not samples:
         from llavida_core.errors import UserError
 

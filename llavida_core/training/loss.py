@@ -37,10 +37,12 @@ def token_nll(logits, labels):
     return nll * targets.ne(IGNORE_INDEX)
 
 
-def weighted_sum(logits, labels, weights):
-    """(Σ w·nll, Σ w) of one micro-batch, with ``weights`` aligned to ``labels`` (unshifted)."""
+def weighted_sum(logits, labels, weights, nll=None):
+    """(Σ w·nll, Σ w) of one micro-batch, with ``weights`` aligned to ``labels`` (unshifted).
+
+    ``nll``: :func:`token_nll` of these logits and labels, when the caller already has it."""
     w = weights[:, 1:].to(logits.device).float()
-    nll = token_nll(logits, labels)
+    nll = token_nll(logits, labels) if nll is None else nll
     return (w * nll).sum(), w.sum()
 
 
@@ -53,11 +55,11 @@ def weighted_loss(logits, labels, weights, normalizer=None):
     return num / norm.clamp_min(1e-12)
 
 
-def span_nll_means(logits, labels, span_ids) -> dict[str, float]:
-    """Mean nll per span name (for logging L_reason, L_meta, L_traj separately)."""
+def span_nll_sums(nll, labels, span_ids) -> dict[str, tuple[float, int]]:
+    """(Σ nll, tokens) per span name from a :func:`token_nll` (L_reason, L_meta, L_traj logged apart)."""
     import torch
 
-    nll = token_nll(logits, labels).detach()
+    nll = nll.detach()
     spans = torch.as_tensor(span_ids)[:, 1:].to(nll.device)
     valid = labels[:, 1:].ne(IGNORE_INDEX)
     out = {}
@@ -66,8 +68,14 @@ def span_nll_means(logits, labels, span_ids) -> dict[str, float]:
             continue
         m = (spans == span_id) & valid
         if m.any():
-            out[name] = float(nll[m].mean())
+            out[name] = (float(nll[m].sum()), int(m.sum()))
     return out
+
+
+def span_nll_means(logits, labels, span_ids) -> dict[str, float]:
+    """Mean nll per span name."""
+    return {name: total / n for name, (total, n) in span_nll_sums(token_nll(logits, labels), labels,
+                                                                    span_ids).items()}
 
 
 # ---------------------------------------------------------------- TPO (DPO objective, §3.4 eq. dpo)

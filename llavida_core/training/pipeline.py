@@ -35,6 +35,17 @@ STAGE_INPUTS = {
     "eval": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft", "tpo", "eval"),
 }
 MARKER = "COMPLETE"
+# Keys that change how a run is watched, not what it computes: a rerun may change them.
+WATCH_ONLY = (("sft", "report_to"), ("tpo", "report_to"))
+
+
+def semantic(data: dict) -> dict:
+    """The config dict without the :data:`WATCH_ONLY` keys."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    for section, key in WATCH_ONLY:
+        if isinstance(out.get(section), dict):
+            out[section].pop(key, None)
+    return out
 
 
 def rank() -> int:
@@ -66,8 +77,17 @@ def parse_stages(text: str | None) -> list[str]:
     return [s for s in STAGES if s in names]  # always in pipeline order
 
 
+def _without_defaults(data, defaults):
+    """``data`` minus the fields equal to ``defaults`` (recursively): a key added later at its default value
+    leaves the digests of existing stages unchanged."""
+    if not isinstance(data, dict) or not isinstance(defaults, dict):
+        return data
+    return {k: _without_defaults(v, defaults.get(k)) for k, v in data.items()
+            if k not in defaults or v != defaults[k]}
+
+
 def config_digest(config: RunConfig, stage: str) -> str:
-    data = config.to_dict()
+    data = _without_defaults(semantic(config.to_dict()), RunConfig().to_dict())
     part = {}
     for key in STAGE_INPUTS[stage]:  # "a.b" picks one field of a section
         value = data
@@ -116,8 +136,8 @@ class Pipeline:
     def write_config(self) -> None:
         path = self.ctx.run_dir / "config.yaml"
         if path.is_file():
-            old = read_run_config(path).to_dict()
-            diff = first_difference(old, self.ctx.config.to_dict())
+            old = semantic(read_run_config(path).to_dict())
+            diff = first_difference(old, semantic(self.ctx.config.to_dict()))
             if diff:
                 raise UserError(f"{path}: this run was made with another config (first difference: {diff}); "
                                 f"use a new --output")

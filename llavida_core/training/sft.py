@@ -42,7 +42,11 @@ def prepare_model(loaded, module_keys, cfg) -> dict:
     """Freezing and LoRA per config; returns a description for the summary."""
     info = {"finetune": cfg.finetune}
     frozen = [p for p, on in (("vision", cfg.freeze_vision), ("projector", cfg.freeze_projector)) if on]
-    if cfg.finetune == "lora":
+    if cfg.finetune == "qlora":  # a 4-bit base: norms in fp32, inputs that carry gradients (peft's recipe)
+        from peft import prepare_model_for_kbit_training
+
+        loaded.model = prepare_model_for_kbit_training(loaded.model, use_gradient_checkpointing=False)
+    if cfg.finetune in ("lora", "qlora"):
         from peft import LoraConfig, get_peft_model
 
         target = cfg.lora.target or module_keys.lora_target
@@ -145,14 +149,15 @@ def run_sft(ctx) -> None:
     if not is_main():
         return
     cands = checkpoints.checkpoint_dirs(trainer_dir)
-    val = rt.samples("val", limit=cfg.sft.select_max_samples) if cfg.sft.select == "val_l2" else []
-    selection = select_checkpoint(ctx, backbone, cands, val_samples=val, lora=cfg.sft.finetune == "lora",
+    val = rt.samples("val", limit=cfg.sft.select_max_samples, subset=cfg.sft.select_subset) \
+        if cfg.sft.select == "val_l2" else []
+    selection = select_checkpoint(ctx, backbone, cands, val_samples=val, lora=cfg.sft.finetune != "full",
                                   base_dir=base_dir, reward=rt.reward(), options=rt.backbone_options)
     chosen = trainer_dir / selection["selected"]
-    best = checkpoints.load_checkpoint(backbone, chosen, base_dir=base_dir, lora=cfg.sft.finetune == "lora",
+    best = checkpoints.load_checkpoint(backbone, chosen, base_dir=base_dir, lora=cfg.sft.finetune != "full",
                                        options=rt.backbone_options)
     checkpoints.save_model(best, work / "model", backbone=backbone.name, data_options=dataset.options,
-                           stage="sft", extra={"checkpoint": selection["selected"]})
+                           stage="sft", extra={"checkpoint": selection["selected"]}, dtype=rt.save_dtype())
     write_json(work / "selection.json", selection)
     processes = trl_seam.world_size()
     write_json(work / "train_summary.json", {

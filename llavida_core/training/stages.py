@@ -14,6 +14,51 @@ from llavida_core.training.pipeline import Context, Pipeline, is_main
 EVAL_VARIANT = "perception_eval"  # RUN/dataset/<this>: the eval split built with eval.perception
 
 
+def check_model_source(cfg: RunConfig, backbone) -> None:
+    """Check ``cfg.model`` before any stage runs, and store it absolute (UserError, one line, exit 2)."""
+    if cfg.model is None:
+        return
+    try:
+        cfg.model = backbone.check_source(cfg.model)
+    except UserError as err:
+        raise UserError(f"--model: {err}") from None
+
+
+# report_to name -> the packages transformers looks for (any one of them will do)
+REPORTER_PACKAGES = {"tensorboard": ("tensorboard", "tensorboardX"), "wandb": ("wandb",), "mlflow": ("mlflow",),
+                     "comet_ml": ("comet_ml",), "neptune": ("neptune",), "clearml": ("clearml",),
+                     "dvclive": ("dvclive",), "azure_ml": ("azureml",), "codecarbon": ("codecarbon",),
+                     "dagshub": ("dagshub",), "flyte": ("flytekit",), "swanlab": ("swanlab",), "trackio": ("trackio",)}
+
+
+def check_finetune(cfg: RunConfig) -> None:
+    """``finetune: qlora`` can run here (a --model checkpoint, bitsandbytes, a CUDA GPU), before any stage."""
+    import importlib.util
+
+    if cfg.sft.finetune != "qlora":
+        return
+    if cfg.model is None:
+        raise UserError("sft.finetune qlora needs --model (a checkpoint to load in 4 bits), not a preset")
+    if importlib.util.find_spec("bitsandbytes") is None:
+        raise UserError("sft.finetune qlora needs the bitsandbytes package (pip install bitsandbytes)")
+    import torch
+
+    if not torch.cuda.is_available():
+        raise UserError("sft.finetune qlora: bitsandbytes 4-bit training needs a CUDA GPU and this machine has "
+                        "none; use finetune lora")
+
+
+def check_reporters(cfg: RunConfig) -> None:
+    """Every ``report_to`` logger's package is installed (one line before any stage runs, not at SFT)."""
+    import importlib.util
+
+    for name in dict.fromkeys([*cfg.sft.report_to, *cfg.tpo.report_to]):
+        packages = REPORTER_PACKAGES.get(name, ())
+        if packages and not any(importlib.util.find_spec(p) for p in packages):
+            hint = " (pip install 'llavida[loggers]')" if name in ("tensorboard", "wandb", "mlflow") else ""
+            raise UserError(f"report_to {name}: the {' or '.join(packages)} package is not installed{hint}")
+
+
 class Runtime:
     """What stages share within one invocation; everything is loaded lazily."""
 
@@ -43,7 +88,9 @@ class Runtime:
         variant = self.ctx.final("build") / EVAL_VARIANT
         return DatasetDir(variant) if variant.is_dir() else self.dataset()
 
-    def samples(self, split: str, limit: int | None = None, *, evaluation: bool = False):
+    def samples(self, split: str, limit: int | None = None, *, evaluation: bool = False, subset: str = "first"):
+        """A split's samples in record order; ``limit`` keeps the first N (``subset="first"``) or N spread
+        evenly over the split (``"spread"``: every scene, not the first few, when records go scene by scene)."""
         from llavida_core.training.data import load_samples
 
         ds = self.eval_dataset() if evaluation else self.dataset()
@@ -53,18 +100,34 @@ class Runtime:
         if key not in self._samples:
             self._samples[key] = load_samples(ds, split)
         rows = self._samples[key]
-        return rows[:limit] if limit is not None else rows
+        if limit is None or limit >= len(rows):
+            return rows
+        if subset == "spread":
+            return [rows[i * len(rows) // limit] for i in range(limit)]
+        return rows[:limit]
 
     # ---------------------------------------------------------------- models
     def initial_model(self):
         cfg = self.config
         if cfg.preset is not None:
             return self.backbone.preset(cfg.preset, seed=cfg.seed, options=self.backbone_options)
+        if cfg.sft.finetune == "qlora":
+            return self.backbone.load(cfg.model, self.backbone_options, quantization="nf4")
         return self.backbone.load(cfg.model, self.backbone_options)
+
+    def save_dtype(self) -> str | None:
+        """dtype of the models the stages save: the ``save_dtype`` option, or with ``auto`` the ``--model``
+        checkpoint's own (a bf16 checkpoint trained in float32 is saved in bf16); None keeps them as trained."""
+        from llavida_core.backbones.loading import checkpoint_dtype
+
+        chosen = getattr(self.backbone_options, "save_dtype", "auto")
+        if chosen != "auto":
+            return chosen
+        return checkpoint_dtype(self.config.model) if self.config.model is not None else None
 
     def base_model_dir(self, loaded, work: Path):
         """Where LoRA checkpoints find their base weights (None for full fine-tuning)."""
-        if self.config.sft.finetune != "lora":
+        if self.config.sft.finetune == "full":
             return None
         if self.config.model is not None:
             return Path(self.config.model)
@@ -106,7 +169,8 @@ def run_build(ctx: Context) -> None:
             if stage.exists():
                 shutil.rmtree(stage)
             summary = synthesize(stage, scenes=syn.scenes, version=cfg.data.version, seed=syn.seed,
-                                 density=syn.density, image_size=tuple(syn.image_size), progress=True)
+                                 density=syn.density, image_size=tuple(syn.image_size), progress=True,
+                                 render_cameras=("CAM_FRONT",) if syn.render == "front" else None)
             write_json(stage / "COMPLETE", {"synthesize": {k: summary[k] for k in ("version", "seed", "density",
                                                                                  "splits")}})
             if dataroot.exists():

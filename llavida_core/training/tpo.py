@@ -146,7 +146,7 @@ def run_tpo(ctx) -> None:
             policy = rt.load_stage_model("sft")
             checkpoints.save_model(policy, work / "model", backbone=rt.backbone.name,
                                    data_options=rt.dataset().options, stage="tpo",
-                                   extra={"note": "no pairs: the SFT model unchanged"})
+                                   extra={"note": "no pairs: the SFT model unchanged"}, dtype=rt.save_dtype())
             write_json(work / "train_summary.json", {"pairs": 0, "steps": 0, "note": "no pairs: SFT model copied"})
         return
     policy = rt.load_stage_model("sft")
@@ -170,7 +170,7 @@ def run_tpo(ctx) -> None:
     if not is_main():
         return
     checkpoints.save_model(policy, work / "model", backbone=rt.backbone.name, data_options=rt.dataset().options,
-                           stage="tpo", extra={"reference": "sft/model"})
+                           stage="tpo", extra={"reference": "sft/model"}, dtype=rt.save_dtype())
     processes = trl_seam.world_size()
     write_json(work / "train_summary.json", {
         "pairs": len(rows), "steps": trainer.state.global_step, "beta": cfg.tpo.beta, "rpo_alpha": cfg.tpo.rpo_alpha,

@@ -25,7 +25,14 @@ from typing import Any, ClassVar
 import torch
 from transformers import Trainer, TrainerCallback, TrainingArguments
 
-from llavida_core.training.loss import chosen_nll, dpo_loss, sequence_logps, weighted_sum
+from llavida_core.training.loss import (
+    chosen_nll,
+    dpo_loss,
+    sequence_logps,
+    span_nll_sums,
+    token_nll,
+    weighted_sum,
+)
 
 _WRAPPER_PARTS = re.compile(r"(^|\.)(base_model\.model|_fsdp_wrapped_module|_checkpoint_wrapped_module|module)\.")
 
@@ -55,7 +62,12 @@ def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None 
     """TrainingArguments from a :class:`llavida_core.config.TrainCommon`; bf16 only where the GPU has it."""
     cuda = torch.cuda.is_available()
     bf16 = bf16_supported() if cfg.bf16 == "auto" else bool(cfg.bf16)
+    checkpointing = gradient_checkpointing(cfg, cuda=cuda)
     kwargs: dict[str, Any] = {}
+    if checkpointing:
+        # Non-reentrant: gradients reach LoRA adapters and a frozen tower's inputs without
+        # enable_input_require_grads, and equal the unchecked ones (tests/test_training_seam.py).
+        kwargs["activation_checkpointing_kwargs"] = {"use_reentrant": False}
     if cfg.max_steps is not None:
         kwargs["max_steps"] = cfg.max_steps
     return TrainingArguments(
@@ -73,11 +85,11 @@ def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None 
         save_steps=cfg.save_steps,
         save_total_limit=cfg.save_total_limit,
         bf16=bf16,
-        activation_checkpointing=False,  # trl's default is on; ~15x slower steps on CPU and nothing saved here
+        activation_checkpointing=checkpointing,
         use_cpu=not cuda,
         seed=seed,
         data_seed=seed,
-        report_to=[],
+        report_to=list(cfg.report_to) or "none",
         remove_unused_columns=False,
         label_names=["labels"],
         dataloader_num_workers=0,
@@ -86,6 +98,14 @@ def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None 
         disable_tqdm=disable_tqdm,
         **kwargs,
     )
+
+
+def gradient_checkpointing(cfg, *, cuda: bool) -> bool:
+    """``auto``: on for a full fine-tune on CUDA (an 8B VLM with six views needs it on one 80 GB GPU),
+    off on CPU (steps ~15x slower for memory these models do not need) and for LoRA."""
+    if cfg.gradient_checkpointing == "auto":
+        return cuda and cfg.finetune == "full"
+    return bool(cfg.gradient_checkpointing)
 
 
 def _clean_name(name: str) -> str:
@@ -159,15 +179,31 @@ class WeightedSFTTrainer(_GroupedOptimizerMixin, Trainer):
         inputs = dict(inputs)
         labels = inputs.pop("labels")
         weights = inputs.pop("loss_weights")
-        inputs.pop("span_ids", None)
+        span_ids = inputs.pop("span_ids", None)
         outputs = model(**inputs)
-        num, den = weighted_sum(outputs.logits, labels, weights)
+        nll = token_nll(outputs.logits, labels)
+        num, den = weighted_sum(outputs.logits, labels, weights, nll=nll)
+        if model.training and span_ids is not None:
+            for name, (total, n) in span_nll_sums(nll, labels, span_ids).items():
+                acc = self._span_stats.setdefault(name, [0.0, 0])
+                acc[0] += total
+                acc[1] += n
         if model.training and num_items_in_batch is not None:
             # DDP/FSDP average gradients over processes; undo that so the global Σw is the only divisor.
             loss = num / num_items_in_batch.to(num.device).clamp_min(1e-12) * self.accelerator.num_processes
         else:
             loss = num / den.clamp_min(1e-12)
         return (loss, outputs) if return_outputs else loss
+
+    _span_stats: ClassVar[dict] = {}  # replaced per instance by make_trainer
+
+    def log(self, logs, start_time=None):
+        """Adds the mean nll per answer token of each span since the last log (``loss_reasoning``,
+        ``loss_meta_action``, ``loss_trajectory``, ``loss_other``) beside the weighted loss."""
+        if self._span_stats and "loss" in logs:
+            logs = {**logs, **{f"loss_{name}": total / max(n, 1) for name, (total, n) in self._span_stats.items()}}
+            self._span_stats.clear()
+        return super().log(logs, start_time)
 
 
 class PairwiseDPOTrainer(_GroupedOptimizerMixin, Trainer):
@@ -224,6 +260,8 @@ def make_trainer(kind: str, *, model, args: TrainingArguments, dataset, collator
                   processing_class=processor, callbacks=list(callbacks))
     trainer.module_keys = module_keys
     trainer.lr_parts = dict(lr_parts)
+    if kind == "sft":
+        trainer._span_stats = {}
     if kind == "dpo":
         trainer.beta = beta
         trainer.rpo_alpha = rpo_alpha

@@ -76,6 +76,16 @@ def tiler_settings(tiler_name: str, tile_px: int) -> tuple[list[list[int]], int]
     return [[rows * tile_px, cols * tile_px]], int(tiler.pool)
 
 
+class _DropMessage:
+    """A logging filter dropping records that contain ``text``."""
+
+    def __init__(self, text: str):
+        self.text = text
+
+    def filter(self, record) -> bool:
+        return self.text not in record.getMessage()
+
+
 class LlavaNextBackbone(HFBackbone):
     name = "llava_next"
     checkpoint = "llava-hf/llama3-llava-next-8b-hf"
@@ -169,8 +179,36 @@ class LlavaNextBackbone(HFBackbone):
             processor.chat_template = self.chat_template.jinja
         return processor
 
-    def load(self, source: str, options: BackboneOptions | dict | None = None) -> HFLoadedBackbone:
-        loaded = super().load(source, options)
+    def after_save(self, directory) -> None:
+        """Save as a stock ``llava_next`` checkpoint that plain transformers loads (same weights, its key layout).
+
+        ``spatial_pool_stride`` stays in config.json and processor_config.json: llavida loads the pooled classes
+        from it; stock ``LlavaNextForConditionalGeneration`` ignores it and runs unpooled (docs/inference.md).
+        """
+        from llavida_core.io import read_json, write_json
+
+        config = read_json(directory / "config.json", "model config")
+        config.update(model_type="llava_next", architectures=["LlavaNextForConditionalGeneration"])
+        write_json(directory / "config.json", config)
+        processor = directory / "processor_config.json"
+        if processor.is_file():
+            data = read_json(processor, "processor config")
+            data["processor_class"] = "LlavaNextProcessor"
+            write_json(processor, data)
+
+    def load(self, source: str, options: BackboneOptions | dict | None = None, *,
+             quantization: str | None = None) -> HFLoadedBackbone:
+        import logging
+
+        # Our saves (and the hub's) say model_type "llava_next"; transformers warns that the pooled config
+        # class differs, but it is the same architecture plus the stride.
+        log = logging.getLogger("transformers.configuration_utils")
+        quiet = _DropMessage(f"to instantiate a model of type `{self.model_class().config_class.model_type}`")
+        log.addFilter(quiet)
+        try:
+            loaded = super().load(source, options, quantization=quantization)
+        finally:
+            log.removeFilter(quiet)
         config = loaded.model.config
         pinpoints, stride = tiler_settings(loaded.options.tiler, config.vision_config.image_size)
         config.image_grid_pinpoints = pinpoints

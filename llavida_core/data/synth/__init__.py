@@ -106,12 +106,14 @@ def _validate(scenes: int, version: str, seed: int, density: int, image_size, jp
 
 def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 0, density: int = 12, *,
                image_size: tuple[int, int] = (320, 180), images: bool = True, jpeg_quality: int = 50,
-               progress: bool = False) -> dict:
+               render_cameras: tuple[str, ...] | None = None, progress: bool = False) -> dict:
     """Write a synthetic nuScenes dataroot at ``output``; returns a summary (per-scene counts, files).
 
     ``density``: agents near the ego (within 50 m) at any keyframe, about the annotations per keyframe
     (the scene holds more agents in total, spread along the ego's route). ``images=False`` writes the
     tables, CAN bus and map only (no JPEG, no LIDAR_TOP point file): benchmark sets of table size.
+    ``render_cameras`` (e.g. ``("CAM_FRONT",)``): draw only these cameras; the others get one blank
+    sky-and-ground image each (rendering is most of the time; a front-view dataset never reads them).
     """
     from llavida_core.data.synth import scenario, writer
     from llavida_core.data.synth.rig import CAMERA_CHANNELS, LIDAR_CHANNEL
@@ -122,10 +124,17 @@ def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 
     options = {"version": version, "scenes": scenes, "seed": seed, "density": density,
                "image_size": [int(image_size[0]), int(image_size[1])], "images": bool(images),
                "jpeg_quality": int(jpeg_quality)}
+    if render_cameras is not None:
+        unknown = sorted(set(render_cameras) - set(CAMERA_CHANNELS))
+        if unknown:
+            raise UserError(f"render cameras: unknown camera {unknown[0]!r}; known: {', '.join(CAMERA_CHANNELS)}")
+        render_cameras = tuple(c for c in CAMERA_CHANNELS if c in render_cameras)
+        options["render_cameras"] = list(render_cameras)
     names = scene_names(version, scenes)
     _check_output(root, version, options)
     opts = writer.Options(version=version, seed=seed, density=density, width=int(image_size[0]),
-                          height=int(image_size[1]), images=bool(images), jpeg_quality=int(jpeg_quality))
+                          height=int(image_size[1]), images=bool(images), jpeg_quality=int(jpeg_quality),
+                          render_cameras=render_cameras)
 
     stage = root / _STAGE.format(version=version)
     if stage.exists():

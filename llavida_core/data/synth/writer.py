@@ -33,6 +33,16 @@ class Options:
     height: int
     images: bool
     jpeg_quality: int
+    render_cameras: tuple[str, ...] | None = None  # None: every camera; the others get a blank image
+
+
+def blank_jpeg(width: int, height: int, quality: int) -> bytes:
+    """The image an unrendered camera gets: sky above, ground below the horizon (a valid JPEG)."""
+    from PIL import Image, ImageDraw
+
+    img = Image.new("RGB", (width, height), images.SKY)
+    ImageDraw.Draw(img).rectangle([0, height // 2, width, height], fill=images.GROUND)
+    return images.jpeg_bytes(img, quality)
 
 
 def _r(v, nd=4) -> float:
@@ -89,6 +99,7 @@ def write_scene(scene: Scene, split: str, opts: Options, tables: TableWriter, st
     log = log_record(scene.name, opts, t0_us, log_tok)
     tables.add("log", log)
     channels = rig.CAMERA_CHANNELS + (rig.LIDAR_CHANNEL,)
+    blank = None
 
     # Calibrated sensors of this scene's car (one record per channel and scene, as in nuScenes).
     cs_tok = {c: token(*base, "calibrated_sensor", c) for c in channels}
@@ -220,7 +231,11 @@ def write_scene(scene: Scene, split: str, opts: Options, tables: TableWriter, st
                 "next": token(*base, "sample_data", c, k + 1) if k + 1 < N_KEYFRAMES else ""})
             if not opts.images:
                 continue
-            if is_cam:
+            if is_cam and opts.render_cameras is not None and c not in opts.render_cameras:
+                if blank is None:
+                    blank = blank_jpeg(opts.width, opts.height, opts.jpeg_quality)
+                (stage / filename).write_bytes(blank)
+            elif is_cam:
                 R = ego_R @ cam_rot[c]
                 t = ego_t + ego_R @ np.array(cams[c].translation)
                 img = images.render_camera(R, t, cam_K[c], opts.width, opts.height, ground, road_quads,
