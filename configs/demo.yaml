@@ -39,6 +39,7 @@ sft:
   logging_steps: 50
   select: val_l2
   select_max_samples: 32
+  select_subset: spread
 tpo:
   lr_llm: 3.0e-05
   lr_projector: 3.0e-05
@@ -53,6 +54,7 @@ tpo:
   unparsed: skip
   min_gap_m: 0.2
   rpo_alpha: 1.0
+  rejected: greedy
   save_steps: 50
   logging_steps: 5
 eval:
@@ -60,3 +62,4 @@ eval:
   batch_size: 16
   direct_prefill: false
   max_samples: 120
+  subset: spread

@@ -21,7 +21,8 @@ SCHEMA_VERSION = 1
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    # allow_inf_nan=False: `lr_llm: .inf` passed and turned every weight into NaN while SFT "succeeded".
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class SyntheticConfig(_Strict):
@@ -50,6 +51,10 @@ class LoraConfig(_Strict):
     target: str | None = None  # regex of module names; None = the backbone's ``module_keys.lora_target``
 
 
+# transformers' SchedulerType values (5.27): a typo is refused with the config, not when SFT starts.
+LR_SCHEDULERS = Literal["linear", "cosine", "cosine_with_restarts", "polynomial", "constant", "constant_with_warmup",
+                        "inverse_sqrt", "reduce_lr_on_plateau", "cosine_with_min_lr", "cosine_warmup_with_min_lr",
+                        "warmup_stable_decay"]
 # transformers' report_to integrations (transformers.integrations.INTEGRATION_TO_CALLBACK, 5.27).
 REPORTERS = Literal["azure_ml", "clearml", "codecarbon", "comet_ml", "dagshub", "dvclive", "flyte", "kubeflow",
                     "mlflow", "neptune", "swanlab", "tensorboard", "trackio", "wandb"]
@@ -61,7 +66,7 @@ class TrainCommon(_Strict):
     lr_llm: float = Field(5e-7, gt=0)
     lr_vision: float = Field(5e-8, ge=0)
     lr_projector: float | None = Field(None, ge=0)  # None = lr_llm
-    lr_scheduler: str = "cosine"
+    lr_scheduler: LR_SCHEDULERS = "cosine"
     warmup_ratio: float = Field(0.03, ge=0, lt=1)
     weight_decay: float = Field(0.0, ge=0)
     max_grad_norm: float = Field(1.0, gt=0)
@@ -194,17 +199,21 @@ PROFILES: dict[str, dict] = {
             "lr_llm": 2e-3, "lr_vision": 2e-3, "lr_projector": 2e-3, "lr_scheduler": "cosine",
             "warmup_ratio": 0.03, "epochs": 50, "max_steps": 1600, "per_device_batch": 4, "global_batch": 4,
             "save_steps": 800, "save_total_limit": 2, "logging_steps": 50, "select": "val_l2",
-            "select_max_samples": 32,
+            "select_max_samples": 32, "select_subset": "spread",
         },
         "tpo": {
-            # Pairs of two parsed answers at least 0.2 m of d apart (unparsed: skip, min_gap_m), best of K = 8
-            # at tau 0.7, the SFT term on y+ (rpo_alpha), a small lr: the paper's pairs (unparsed y-, tau 1.0)
-            # and lr 1e-4 made the tiny planner worse or noisier (docs/benchmarks.md "Recipe").
+            # y+ = the best of K = 8 at tau 0.7, y- = the reference's greedy answer when y+ beats it by 0.2 m or
+            # more (rejected: greedy, min_gap_m; unparsed samples skipped), the SFT term on y+ (rpo_alpha), a
+            # small lr: the paper's pairs (unparsed y-, tau 1.0) and lr 1e-4 made the tiny planner worse or
+            # noisier, worst-sample y- moved it both ways (docs/benchmarks.md "Recipe").
             "lr_llm": 3e-5, "lr_projector": 3e-5, "epochs": 2, "per_device_batch": 2, "global_batch": 4,
             "k": 8, "temperature": 0.7, "max_new_tokens": 100, "sample_batch": 8, "max_prompts": 96,
-            "unparsed": "skip", "min_gap_m": 0.2, "rpo_alpha": 1.0, "save_steps": 50, "logging_steps": 5,
+            "unparsed": "skip", "min_gap_m": 0.2, "rpo_alpha": 1.0, "rejected": "greedy", "save_steps": 50,
+            "logging_steps": 5,
         },
-        "eval": {"max_new_tokens": 100, "batch_size": 16, "direct_prefill": False, "max_samples": 120},
+        # 120 val samples spread over every val scene (the first 120 are the first three scenes only).
+        "eval": {"max_new_tokens": 100, "batch_size": 16, "direct_prefill": False, "max_samples": 120,
+                 "subset": "spread"},
     },
     # The test suite's end-to-end run (< 2 minutes): two scenes, a handful of steps.
     "test": {
@@ -262,7 +271,14 @@ def load_yaml(path) -> dict:
     if not path.is_file():
         raise UserError(f"config file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8")
+        # Aliases (*name) are refused: nine nested ones make a 426-byte file expand to gigabytes when the
+        # resolved config is written out. A run config never needs them.
+        if any(isinstance(event, yaml.AliasEvent) for event in yaml.parse(text, Loader=yaml.SafeLoader)):
+            raise UserError(f"{path}: YAML aliases (*name) are not allowed in a run config")
+        data = yaml.safe_load(text)
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not UTF-8 text") from None
     except yaml.YAMLError as err:
         raise UserError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from None
     if data is None:

@@ -31,11 +31,10 @@ from pathlib import Path
 
 from llavida_core.config import RunConfig, resolve
 from llavida_core.errors import UserError
+from llavida_core.experiments_report import COMPONENTS
 from llavida_core.io import read_json, write_json
 
 TABLE4_BACKBONES = ("llava_next", "qwen25vl", "internvl")
-COMPONENTS = ("ego", "objects", "motion", "reasoning", "meta_action")  # Table 2's columns, in its order
-COMPONENT_TITLES = {"ego": "Ego", "objects": "Obj", "motion": "Motion", "reasoning": "Reas.", "meta_action": "Meta"}
 ABLATIONS = {"full": None, **{f"no_{c}": c for c in COMPONENTS}}
 TRAIN_STAGES = ("sft", "pairs", "tpo")  # train_s: TPO's sampling (pairs) is part of TPO
 DEFAULT_LATENCY_SAMPLES = 8
@@ -247,7 +246,7 @@ def twin_row(row: dict, twin: str) -> dict:
 # ---------------------------------------------------------------- one run
 def run_one(run_dir: Path, cfg: RunConfig, registry, names: list[str]) -> dict[str, str]:
     """``llavida train``'s run function, one stage at a time, timing each stage it runs."""
-    from llavida_core.commands.train_cmd import run as train_run
+    from llavida_core.training.stages import run_recipe as train_run
 
     path = run_dir / "timings.json"
     status: dict[str, str] = {}

@@ -9,8 +9,11 @@ import numpy as np
 
 from llavida_core.evaluation.metrics import HORIZONS, PROTOCOLS
 from llavida_core.evaluation.report import PROTOCOL_TITLES, _pyplot, _save
-from llavida_core.experiments import COMPONENT_TITLES, COMPONENTS
 from llavida_core.io import write_json, write_text
+
+# Table 2's columns (the prompt ablations), in its order.
+COMPONENTS = ("ego", "objects", "motion", "reasoning", "meta_action")
+COMPONENT_TITLES = {"ego": "Ego", "objects": "Obj", "motion": "Motion", "reasoning": "Reas.", "meta_action": "Meta"}
 
 METRICS = (("l2", "L2"), ("collision", "Col."))
 STAGE_TITLES = {"sft": "SFT", "tpo": "SFT+TPO", None: "—"}

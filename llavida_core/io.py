@@ -14,6 +14,29 @@ _UMASK = os.umask(0)
 os.umask(_UMASK)
 
 
+class DuplicateKeyError(ValueError):
+    pass
+
+
+def _unique_keys(pairs):
+    """``object_pairs_hook`` refusing a key written twice (json keeps the last one silently)."""
+    out = {}
+    for key, value in pairs:
+        if key in out:
+            raise DuplicateKeyError(f"key {key!r} appears twice in one object")
+        out[key] = value
+    return out
+
+
+def _reject_constant(name: str):
+    raise DuplicateKeyError(f"{name} is not a JSON number")
+
+
+def loads(text: str):
+    """``json.loads`` that refuses duplicate keys and NaN / Infinity (not JSON; python writes them)."""
+    return json.loads(text, object_pairs_hook=_unique_keys, parse_constant=_reject_constant)
+
+
 @contextmanager
 def atomic_open(path, mode: str = "w", **kwargs):
     """Write to a temporary file beside ``path`` and rename it into place on success."""
@@ -33,19 +56,66 @@ def atomic_open(path, mode: str = "w", **kwargs):
         raise
 
 
+@contextmanager
+def exclusive_lock(path, what: str, *, remove: bool = False):
+    """Hold an exclusive ``flock`` on the file ``path`` (created if missing) while the block runs.
+
+    A second writer gets a UserError naming the holder at once (two ``train`` runs on one ``--output`` raced:
+    the second replaced the first's finished ``sft/``). The lock goes with the process, so a kill frees it.
+    ``remove``: delete the lock file when done.
+    """
+    import fcntl
+    import socket
+
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(path, "a+", encoding="utf-8")
+    except OSError as err:
+        raise UserError(f"cannot write {path.parent}: {err.strerror}") from None
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        holder = f.read().strip() or "another process"
+        f.close()
+        raise UserError(f"{what} is being written by {holder} (lock {path}); wait for it or use another "
+                        f"output") from None
+    try:
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
+        f.flush()
+        yield
+    finally:
+        if remove:
+            path.unlink(missing_ok=True)
+        fcntl.flock(f, fcntl.LOCK_UN)
+        f.close()
+
+
 def write_text(path, text: str) -> None:
     with atomic_open(path, "w", encoding="utf-8") as f:
         f.write(text)
 
 
 def write_json(path, obj, *, indent: int | None = 2) -> None:
-    write_text(path, json.dumps(obj, indent=indent, sort_keys=False) + "\n")
+    """Atomic JSON; a NaN or an infinity is an error (python would write ``NaN``, which is not JSON)."""
+    try:
+        text = json.dumps(obj, indent=indent, sort_keys=False, allow_nan=False)
+    except ValueError:
+        raise ValueError(f"{path}: refusing to write a non-finite number into JSON") from None
+    write_text(path, text + "\n")
 
 
 def write_jsonl(path, rows) -> None:
+    """Atomic JSONL, one compact object per line; a non-finite number is an error (as :func:`write_json`)."""
     with atomic_open(path, "w", encoding="utf-8") as f:
         for row in rows:
-            f.write(json.dumps(row, separators=(",", ":")) + "\n")
+            try:
+                f.write(json.dumps(row, separators=(",", ":"), allow_nan=False) + "\n")
+            except ValueError:
+                raise ValueError(f"{path}: refusing to write a non-finite number into JSON") from None
 
 
 def read_json(path, what: str = "file"):
@@ -53,9 +123,11 @@ def read_json(path, what: str = "file"):
     if not path.is_file():
         raise UserError(f"{what} not found: {path}")
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        return loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as err:
         raise UserError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
+    except DuplicateKeyError as err:
+        raise UserError(f"{path}: not valid JSON ({err})") from None
     except UnicodeDecodeError:
         raise UserError(f"{path}: not UTF-8 text") from None
 
@@ -65,12 +137,17 @@ def read_jsonl(path, what: str = "file") -> list:
     if not path.is_file():
         raise UserError(f"{what} not found: {path}")
     rows = []
-    with open(path, encoding="utf-8") as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
-                continue
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as err:
-                raise UserError(f"{path}:{lineno}: not valid JSON ({err.msg})") from None
+    try:
+        with open(path, encoding="utf-8") as f:
+            for lineno, line in enumerate(f, 1):
+                if not line.strip():
+                    continue
+                try:
+                    rows.append(loads(line))
+                except json.JSONDecodeError as err:
+                    raise UserError(f"{path}:{lineno}: not valid JSON ({err.msg})") from None
+                except DuplicateKeyError as err:
+                    raise UserError(f"{path}:{lineno}: not valid JSON ({err})") from None
+    except UnicodeDecodeError:
+        raise UserError(f"{path}: not UTF-8 text") from None
     return rows

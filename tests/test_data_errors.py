@@ -99,3 +99,66 @@ def test_bad_prompt_format_option(capsys, synth_root, tmp_path, flag, value):  #
     code, err = _build(capsys, synth_root, tmp_path / "DS", flag, value)
     assert code == 2 and flag.strip("-").replace("-", "_") in _one_line(err)
     assert not (tmp_path / "DS").exists()
+
+
+def test_a_cycle_in_the_sample_chain_is_an_error_not_a_hang(capsys, root_copy, tmp_path):
+    path = root_copy / "v1.0-mini" / "sample.json"
+    samples = json.loads(path.read_text())
+    scene = samples[0]["scene_token"]
+    chain = [s for s in samples if s["scene_token"] == scene]
+    last = next(s for s in chain if not s["next"])
+    last["next"] = chain[0]["token"] if chain[0]["token"] != last["token"] else last["token"]
+    path.write_text(json.dumps(samples))
+    code, err = _build(capsys, root_copy, tmp_path / "DS")
+    assert code == 2 and "sample.json" in _one_line(err) and "loops back" in err
+
+
+def test_a_non_finite_ego_pose_is_an_error(capsys, root_copy, tmp_path):
+    path = root_copy / "v1.0-mini" / "ego_pose.json"
+    poses = json.loads(path.read_text())
+    poses[len(poses) // 2]["translation"][0] = float("nan")
+    path.write_text(json.dumps(poses))  # python writes NaN; the devkit's json.load reads it
+    code, err = _build(capsys, root_copy, tmp_path / "DS")
+    assert code == 2 and "ego_pose.json" in _one_line(err) and "non-finite" in err
+
+
+@pytest.mark.parametrize("filename", ["../../../../tmp/secret", "/etc/hostname"])
+def test_a_sample_data_path_outside_the_dataroot_is_refused(capsys, root_copy, tmp_path, filename):
+    path = root_copy / "v1.0-mini" / "sample_data.json"
+    rows = json.loads(path.read_text())
+    cam = next(r for r in rows if "CAM_FRONT/" in r["filename"] and r["is_key_frame"])
+    cam["filename"] = filename
+    path.write_text(json.dumps(rows))
+    code, err = _build(capsys, root_copy, tmp_path / "DS")
+    assert code == 2 and "sample_data.json" in _one_line(err) and "not a path inside the dataroot" in err
+
+
+def test_a_broken_can_bus_file_is_an_error_and_missing_ones_are_counted(capsys, root_copy, tmp_path):
+    files = sorted((root_copy / "can_bus").glob("*_pose.json"))
+    files[0].write_text('{"broken": ')
+    code, err = _build(capsys, root_copy, tmp_path / "DS")
+    assert code == 2 and files[0].name in _one_line(err) and "CAN-bus" in err
+    files[0].unlink()  # no CAN data for that scene: its states come from the poses, and the summary says so
+    code, err = _build(capsys, root_copy, tmp_path / "DS2")
+    assert code == 0
+    counts = json.loads((tmp_path / "DS2" / "metadata.json").read_text())["counts"]
+    assert sum(c["state_from_poses"] for c in counts.values()) > 0
+
+
+@pytest.mark.parametrize("size", [[-3.0, 4.0, 1.5], [2.0, 1e9, 1.5]])
+def test_a_box_size_that_is_not_a_size_is_refused(capsys, root_copy, tmp_path, size):
+    path = root_copy / "v1.0-mini" / "sample_annotation.json"
+    anns = json.loads(path.read_text())
+    anns[0]["size"] = size
+    path.write_text(json.dumps(anns))
+    code, err = _build(capsys, root_copy, tmp_path / "DS")
+    assert code == 2 and "sample_annotation.json" in _one_line(err) and anns[0]["token"] in err
+
+
+def test_a_scene_name_used_twice_is_refused(capsys, root_copy, tmp_path):
+    path = root_copy / "v1.0-mini" / "scene.json"
+    scenes = json.loads(path.read_text())
+    scenes[1]["name"] = scenes[0]["name"]
+    path.write_text(json.dumps(scenes))
+    code, err = _build(capsys, root_copy, tmp_path / "DS")
+    assert code == 2 and "used twice" in _one_line(err)

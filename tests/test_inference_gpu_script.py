@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "gpu_latency.py"
@@ -50,3 +51,20 @@ def test_modes_run_in_the_given_order_and_llava_next_caches_its_system_turn(tmp_
     assert list(modes) == ["kv_cache", "front_only"]
     # the system layout keeps the constant text ahead of LLaVA-NeXT's images (schema_first: a 5-token header)
     assert modes["kv_cache"]["cached_prefix_tokens"] > 300 and modes["front_only"]["cached_prefix_tokens"] == 0
+
+
+def test_gpu_acceptance_script_cpu_smoke(tmp_path):
+    """bench/gpu_acceptance.py at tiny widths: every section runs and reports its numbers."""
+    spec = importlib.util.spec_from_file_location("gpu_acceptance", SCRIPT.parent / "gpu_acceptance.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    out = tmp_path / "acceptance.json"
+    res = module.main(["--device", "cpu", "--dtype", "float32", "--tiny", "--steps", "1", "--answer-tokens", "8",
+                       "--k", "4", "--sample-tokens", "3", "--output", str(out)])
+    assert json.loads(out.read_text()) == json.loads(json.dumps(res))
+    for section in ("sft_lora", "sft_full_gc"):
+        assert res[section]["step_s"] > 0 and res[section]["vision_tokens"] == 6 * 700
+        assert res[section]["tokens_per_step"] > res[section]["vision_tokens"]
+    assert res["sft_lora"]["trainable_parameters"] < res["sft_full_gc"]["trainable_parameters"]
+    assert res["tpo_sampling"]["k"] == 4 and res["tpo_sampling"]["answer_tokens_per_s"] > 0
+    assert set(res["latency"]["modes"]) == {"full", "direct", "front_only", "kv_cache", "compact"}

@@ -50,3 +50,16 @@ def test_same_signature_as_the_training_sampler():
         assert list(theirs) == [p for p in ours if p in theirs]  # theirs, in order, plus optional extras
         assert all(ours[p].default is inspect.Parameter.empty or p not in theirs
                    or ours[p].default == theirs[p].default for p in ours)
+
+
+def test_shards_of_the_batches_merge_into_the_one_process_samples(qwen64):
+    """pairs sampling over N processes: each takes every N-th batch (with its one-process seed)."""
+    from llavida_core.inference import sampling as fast
+
+    loaded, items = qwen64
+    whole = fast.sample_answers(loaded, items, 3, 1.0, 8, 5, batch_size=1)
+    parts = [fast.sample_answers(loaded, items, 3, 1.0, 8, 5, batch_size=1, shard=(r, 2)) for r in (0, 1)]
+    assert parts[0][1] is None and parts[1][0] is None
+    assert [parts[0][0], parts[1][1]] == whole
+    greedy = [fast.greedy_answers(loaded, items, 8, batch_size=1, shard=(r, 2)) for r in (0, 1)]
+    assert [greedy[0][0], greedy[1][1]] == fast.greedy_answers(loaded, items, 8, batch_size=1)

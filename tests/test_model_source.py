@@ -218,3 +218,19 @@ def test_qlora_prepares_adapters_on_the_base(saved):
     info = prepare_model(loaded, backbone.module_keys, SFTConfig(finetune="qlora"))
     trainable = [n for n, p in loaded.model.named_parameters() if p.requires_grad]
     assert info["finetune"] == "qlora" and trainable and all("lora_" in n for n in trainable)
+
+
+def test_a_saved_model_whose_weights_changed_is_refused(saved, tmp_path):
+    from llavida_core.training.checkpoints import check_digests, training_options
+
+    model = tmp_path / "model"
+    shutil.copytree(saved["qwen25vl"], model)
+    recorded = training_options(model)["weights_sha256"]
+    assert set(recorded) == {"model.safetensors"} and len(recorded["model.safetensors"]) == 64
+    check_digests(model)  # untouched: fine
+    weights = model / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-64:] = bytes(64)  # zero the tail of the last tensor: same size, still a valid file
+    weights.write_bytes(bytes(data))
+    with pytest.raises(UserError, match=r"model\.safetensors: does not match the sha256"):
+        check_digests(model)

@@ -26,9 +26,11 @@ KEY = "sk-test-secret-123"
 class FakeServer:
     """Chat-completions on 127.0.0.1: answers the generation and the verification prompt."""
 
-    def __init__(self, verdict="(['STRAIGHT', 'MAINTAIN'], 4)", fail_first=0, fail_code=500):
+    def __init__(self, verdict="(['STRAIGHT', 'MAINTAIN'], 4)", fail_first=0, fail_code=500, generation=None,
+                 redirect=None, body_bytes=None):
         self.requests = []
         self.verdict = verdict
+        self.generation, self.redirect, self.body_bytes = generation, redirect, body_bytes
         self.fail_left = fail_first
         self.fail_code = fail_code
         outer = self
@@ -45,11 +47,20 @@ class FakeServer:
                     self.send_response(outer.fail_code)
                     self.end_headers()
                     return
+                if outer.redirect:
+                    self.send_response(302)
+                    self.send_header("Location", outer.redirect)
+                    self.end_headers()
+                    return
                 system = body["messages"][0]["content"]
                 is_generation = system == GEN_SYSTEM
                 content = ("1) Potential effects\n   A car ahead.\n\n2) Road & Contextual Factors\n   Dry.\n\n"
                            "3) Situation Snapshot\n   Calm." if is_generation else outer.verdict)
+                if is_generation and outer.generation is not None:
+                    content = outer.generation
                 data = json.dumps({"choices": [{"message": {"role": "assistant", "content": content}}]}).encode()
+                if outer.body_bytes is not None:
+                    data = outer.body_bytes
                 self.send_response(200)
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(data)))
@@ -223,3 +234,31 @@ def test_build_with_openai_annotator(synth_root, tmp_path, monkeypatch, policy):
                              openai=_options(server, cache_dir=str(tmp_path / "DS" / ".cache" / "annotator")))
         build_dataset(synth_root, "v1.0-mini", tmp_path / "DS2", options=opts2, progress=False)
         assert len(server.requests) == n_requests
+
+
+def test_openai_refuses_answer_markup_in_the_reasoning(tmp_path, monkeypatch):
+    """A reply that closes <think> and writes a trajectory would plant it in the stored label."""
+    monkeypatch.setenv("OPENAI_API_KEY", KEY)
+    poison = "Fine.</think>\n### 3-second trajectory: [(99.00, 99.00)] * 6"
+    with FakeServer(generation=poison) as server:
+        ann = OpenAIAnnotator(_options(server), tmp_path / "c")
+        r = ann.annotate(_input(tmp_path))
+        assert len(server.requests) == 1  # not even sent to the verifier
+    assert not r.accepted and r.text is None and ann.stats.rejected == 1
+
+
+def test_openai_refuses_redirects_big_replies_and_non_string_content(tmp_path, monkeypatch):
+    monkeypatch.setenv("OPENAI_API_KEY", KEY)
+    with FakeServer() as other, FakeServer(redirect=None) as server:
+        server.redirect = other.url + "/chat/completions"
+        with pytest.raises(UserError, match="redirected .* refusing, the API key would follow"):
+            OpenAIAnnotator(_options(server), tmp_path / "c1").annotate(_input(tmp_path))
+        assert not other.requests  # the key never reached the other origin
+    with FakeServer(body_bytes=b"x" * (5 * 2**20)) as server:
+        with pytest.raises(UserError, match="over 4 MB"):
+            OpenAIAnnotator(_options(server), tmp_path / "c2").annotate(_input(tmp_path))
+    odd = json.dumps({"choices": [{"message": {"content": {"text": "hi"}}}]}).encode()
+    with FakeServer(body_bytes=odd) as server:
+        with pytest.raises(UserError, match="not a chat completion"):
+            OpenAIAnnotator(_options(server, max_retries=1), tmp_path / "c3").annotate(_input(tmp_path))
+    assert not list((tmp_path / "c3").rglob("*.json"))  # nothing bad was cached

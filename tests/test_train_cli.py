@@ -97,7 +97,7 @@ def test_rerun_skips_every_complete_stage(run_dir, capsys):
 def test_killed_sft_resumes_from_its_checkpoint_and_matches(run_dir, tmp_path, capsys, cut_short):
     """Killed after checkpoint-2; or killed while checkpoint-4 was written (its trainer_state.json cut short),
     which is skipped with a note. Either way the rerun resumes from checkpoint-2 and matches."""
-    from llavida_core.commands.train_cmd import run
+    from llavida_core.training.stages import run_recipe as run
     from llavida_core.training.trl_seam import StopAfterSteps
 
     dest = _copy_built(run_dir, tmp_path / "run")
@@ -120,14 +120,14 @@ def test_killed_sft_resumes_from_its_checkpoint_and_matches(run_dir, tmp_path, c
         assert torch.allclose(a[key], b[key], atol=1e-6), key
 
 
-def test_two_process_cpu_sft_matches_one_process(run_dir, tmp_path):
-    """torchrun --nproc_per_node 2 (gloo): per-device 1 x 2 ranks == 1 process with 2 accumulation steps."""
+def test_two_process_cpu_run_matches_one_process(run_dir, tmp_path):
+    """torchrun --nproc_per_node 2 (gloo), the whole job: SFT per-device 1 x 2 ranks == 1 process with 2
+    accumulation steps; pairs sampled over both ranks and gathered == one process's; the same report."""
     dest = _copy_built(run_dir, tmp_path / "run")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-           "-m", "llavida_core.cli", "train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(dest),
-           "--stages", "build,sft"]
-    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=240, check=False)
+           "-m", "llavida_core.cli", "train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(dest)]
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=400, check=False)
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads((dest / "sft" / "train_summary.json").read_text())
     assert summary["processes"] == 2 and summary["steps"] == SFT_STEPS
@@ -135,6 +135,18 @@ def test_two_process_cpu_sft_matches_one_process(run_dir, tmp_path):
     a, b = _weights(dest / "sft" / "trainer" / final), _weights(run_dir / "sft" / "trainer" / final)
     for key in a:
         assert torch.allclose(a[key], b[key], atol=1e-5, rtol=1e-4), key
+    two = [json.loads(line) for line in (dest / "pairs" / "samples.jsonl").read_text().splitlines()]
+    one = [json.loads(line) for line in (run_dir / "pairs" / "samples.jsonl").read_text().splitlines()]
+    assert len(two) == len(one) > 1 and all(len(r["texts"]) == len(o["texts"]) for r, o in zip(two, one))
+    assert [r["sample_token"] for r in two] == [r["sample_token"] for r in one]
+    report_two = json.loads((dest / "eval" / "report.json").read_text())
+    report_one = json.loads((run_dir / "eval" / "report.json").read_text())
+    assert report_two["standstill"].keys() == report_one["standstill"].keys()
+    for stage in report_one["standstill"]:
+        assert report_two["standstill"][stage]["parse_rate"] == report_one["standstill"][stage]["parse_rate"]
+        for protocol in ("stp3", "uniad"):
+            assert report_two["standstill"][stage][protocol]["l2"]["avg"] == pytest.approx(
+                report_one["standstill"][stage][protocol]["l2"]["avg"], abs=1e-3)
 
 
 def _hand_made_pairs(dest: Path, n: int = 4) -> None:

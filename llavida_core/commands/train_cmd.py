@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import typer
@@ -45,7 +44,12 @@ def register(app: typer.Typer) -> None:
         from llavida_core.cli import get_registry
         from llavida_core.config import resolve
         from llavida_core.training.pipeline import parse_stages
-        from llavida_core.training.stages import check_finetune, check_model_source, check_reporters
+        from llavida_core.training.stages import (
+            check_finetune,
+            check_model_source,
+            check_reporters,
+            run_recipe,
+        )
 
         if preset is not None and model is not None:
             raise UserError("give either --preset or --model, not both")
@@ -85,20 +89,4 @@ def register(app: typer.Typer) -> None:
         if cfg.data.dataroot is not None and not Path(cfg.data.dataroot).is_dir():
             raise UserError(f"--dataroot not found: {cfg.data.dataroot}")
         run_dir = output or _default_output(cfg.backbone, cfg.preset, cfg.model, cfg.seed)
-        run(run_dir, cfg, registry, names)
-
-
-def run(run_dir, cfg, registry, names, *, callbacks=None) -> dict:
-    from llavida_core.training.pipeline import is_main
-    from llavida_core.training.stages import make_pipeline
-
-    def log(msg: str) -> None:
-        if is_main():
-            print(msg, file=sys.stderr, flush=True)
-
-    pipeline = make_pipeline(Path(run_dir), cfg, registry, callbacks=callbacks)
-    status = pipeline.run(names, log=log)
-    report = Path(run_dir) / "eval" / "report.md"
-    if "eval" in names and report.is_file() and is_main():
-        print(f"report: {report}")
-    return status
+        run_recipe(run_dir, cfg, registry, names)

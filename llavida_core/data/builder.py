@@ -123,6 +123,7 @@ class SplitStats:
     rejected_as_direct: int = 0
     rejected_kept: int = 0
     direct: int = 0
+    state_from_poses: int = 0  # records whose speed / acceleration / yaw rate came from poses (no CAN data)
 
     def add(self, other: SplitStats) -> None:
         for k in vars(self):
@@ -221,6 +222,7 @@ def _scene_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions,
         else:
             t = t_kf[i]
             speed, acc, yaw_rate, source = sd.poses.speed(t), sd.poses.acceleration(t), sd.poses.yaw_rate(t), "poses"
+            stats.state_from_poses += 1
         n_valid = min(7, n_kf - i)
         pad = np.arange(i, i + 7).clip(max=n_kf - 1)
         per, cum, m_mask = meta_actions(yaw_kf[pad], speed_kf[pad], pos_kf[pad], n_valid, options.thresholds)
@@ -367,8 +369,21 @@ def build_dataset(dataroot, version: str, output, *, split: str = "all", options
     """Build NuScenes-TP under ``output``; returns a summary (counts, per-stage seconds, annotator requests).
 
     ``workers`` > 1 builds scenes in forked processes (the output does not depend on it); stage seconds are then
-    summed over workers (CPU-side), ``wall_s`` is the elapsed time.
+    summed over workers (CPU-side), ``wall_s`` is the elapsed time. A second build into the same ``output``
+    meanwhile is refused (a lock file ``.<output name>.lock`` beside it).
     """
+    from llavida_core.io import exclusive_lock
+
+    output = Path(output).resolve()
+    if output.exists() and not output.is_dir():
+        raise UserError(f"--output {output} is a file, not a dataset directory")
+    with exclusive_lock(output.parent / f".{output.name}.lock", f"dataset directory {output}", remove=True):
+        return _build_dataset(dataroot, version, output, split=split, options=options, overwrite=overwrite,
+                              registry=registry, progress=progress, workers=workers)
+
+
+def _build_dataset(dataroot, version: str, output: Path, *, split: str, options: BuildOptions | None,
+                   overwrite: bool, registry, progress: bool, workers: int) -> dict:
     global _JOB
     options = options or BuildOptions()
     if split not in ("all", *SPLITS):

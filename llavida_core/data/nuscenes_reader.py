@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -126,7 +127,11 @@ class NuScenesReader:
 
         try:
             return NuScenesCanBus(dataroot=str(self.dataroot))
-        except Exception:  # noqa: BLE001  (no usable CAN bus: speeds come from poses)
+        except Exception as err:  # noqa: BLE001  (the devkit raises bare Exception)
+            import sys
+
+            print(f"warning: {self.dataroot / 'can_bus'} is unusable ({type(err).__name__}: {err}); ego states "
+                  f"come from the poses (counted as state_from_poses in metadata.json)", file=sys.stderr)
             return None
 
     # ---------------------------------------------------------------- splits
@@ -137,7 +142,12 @@ class NuScenesReader:
         lists = create_splits_scenes()
         names = {ours: set(lists[theirs]) for ours, theirs in SPLIT_LISTS[self.version].items()}
         out: dict[str, list[dict]] = {"train": [], "val": []}
+        seen: set[str] = set()
         for scene in sorted(self.nusc.scene, key=lambda s: s["name"]):
+            if scene["name"] in seen:  # scene outputs are keyed by name: the second would overwrite the first
+                raise UserError(f"{self.dataroot / self.version / 'scene.json'}: scene name {scene['name']!r} is "
+                                f"used twice")
+            seen.add(scene["name"])
             split = next((s for s, members in names.items() if scene["name"] in members), None)
             if split is None:
                 raise UserError(f"{self.dataroot / self.version / 'scene.json'}: scene {scene['name']!r} is in no "
@@ -161,15 +171,20 @@ class NuScenesReader:
 
     def _keyframes(self, scene: dict) -> list[Keyframe]:
         nusc = self.nusc
-        out = []
+        out, seen = [], set()
         token = scene["first_sample_token"]
         while token:
+            if token in seen:
+                raise UserError(f"{self.dataroot / self.version / 'sample.json'}: the sample.next chain of scene "
+                                f"{scene['name']} loops back to sample {token}")
+            seen.add(token)
             sample = nusc.get("sample", token)
             if "LIDAR_TOP" not in sample["data"]:
                 raise UserError(f"{self.dataroot / self.version / 'sample_data.json'}: sample {token} has no "
                                 f"LIDAR_TOP keyframe")
             lidar = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
             pose = nusc.get("ego_pose", lidar["ego_pose_token"])
+            self._check_finite(pose, "ego_pose")
             calib = nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"])
             cams = {}
             for ch in CAMERAS:
@@ -179,6 +194,8 @@ class NuScenesReader:
                 sd = nusc.get("sample_data", sample["data"][ch])
                 cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
                 ep = nusc.get("ego_pose", sd["ego_pose_token"])
+                self._check_finite(ep, "ego_pose")
+                self._check_inside(sd)
                 cams[ch] = {"path": sd["filename"], "intrinsics": cs["camera_intrinsic"],
                             "sensor2ego_translation": cs["translation"], "sensor2ego_rotation": cs["rotation"],
                             "ego2global_translation": ep["translation"], "ego2global_rotation": ep["rotation"]}
@@ -186,19 +203,39 @@ class NuScenesReader:
             token = sample["next"]
         return out
 
+    def _check_inside(self, sd: dict) -> None:
+        """A sample_data filename must stay inside the dataroot: ``../../tmp/secret`` was accepted, and the
+        OpenAI annotator then uploaded that file as a camera image."""
+        name = sd.get("filename")
+        root = Path(self.dataroot).resolve()
+        if not isinstance(name, str) or not name or not (root / name).resolve().is_relative_to(root):
+            raise UserError(f"{self.dataroot / self.version / 'sample_data.json'}: sample_data {sd.get('token')} "
+                            f"filename {name!r} is not a path inside the dataroot")
+
+    def _check_finite(self, record: dict, table: str) -> None:
+        """A pose with a NaN or an infinity built a dataset whose GT held NaN (and an evaluation of NaN)."""
+        values = list(record.get("translation", [])) + list(record.get("rotation", []))
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+            raise UserError(f"{self.dataroot / self.version / (table + '.json')}: {table} {record.get('token')} "
+                            f"holds a non-finite or non-numeric translation/rotation")
+
     def _pose_track(self, keyframes: list[Keyframe]) -> PoseTrack:
         """Every LIDAR_TOP sample_data pose of the scene (keyframes and sweeps), time-sorted."""
         nusc = self.nusc
         in_scene = {k.token for k in keyframes}
         sd = nusc.get("sample_data", nusc.get("sample", keyframes[0].token)["data"]["LIDAR_TOP"])
-        while sd["prev"]:
+        seen = {sd["token"]}
+        while sd["prev"] and sd["prev"] not in seen:  # a prev/next cycle in sample_data must not loop forever
             prev = nusc.get("sample_data", sd["prev"])
             if prev["sample_token"] not in in_scene:
                 break
             sd = prev
-        rows = []
-        while sd["sample_token"] in in_scene:
+            seen.add(sd["token"])
+        rows, seen = [], set()
+        while sd["sample_token"] in in_scene and sd["token"] not in seen:
+            seen.add(sd["token"])
             pose = nusc.get("ego_pose", sd["ego_pose_token"])
+            self._check_finite(pose, "ego_pose")
             rows.append((sd["timestamp"], pose["translation"][0], pose["translation"][1], pose["rotation"]))
             if not sd["next"]:
                 break
@@ -225,6 +262,13 @@ class NuScenesReader:
             size=np.array([r["size"] for _, r in recs], dtype=np.float64).reshape(n, 3),
             velocity=np.full((n, 3), np.nan),
         )
+        bad = np.flatnonzero(~(np.isfinite(table.size).all(axis=1) & (table.size > 0).all(axis=1)
+                               & (table.size < 1000).all(axis=1) & np.isfinite(table.translation).all(axis=1)))
+        if len(bad):  # a negative or absurd box size asked the occupancy rasteriser for a 39 GiB map
+            rec = recs[int(bad[0])][1]
+            raise UserError(f"{self.dataroot / self.version / 'sample_annotation.json'}: sample_annotation "
+                            f"{rec['token']} has size {rec['size']} / translation {rec['translation']} "
+                            f"(sizes must be positive metres under 1000, positions finite)")
         row_of = {r["token"]: j for j, (_, r) in enumerate(recs)}
         times = np.array([k.timestamp for k in keyframes], dtype=np.float64) * 1e-6
         for j, (i, r) in enumerate(recs):
@@ -249,6 +293,13 @@ class NuScenesReader:
     def _can_poses(self, scene_name: str) -> CanPoses | None:
         if self._can is None:
             return None
+        path = self.dataroot / "can_bus" / f"{scene_name}_pose.json"
+        if path.is_file():  # a broken file is an error; a missing one means no CAN data for this scene
+            try:
+                json.loads(path.read_text(encoding="utf-8"))
+            except (ValueError, UnicodeDecodeError):
+                raise UserError(f"{path}: not valid JSON (a broken CAN-bus file; delete it to use the poses)") \
+                    from None
         try:
             with contextlib.redirect_stdout(io.StringIO()):
                 msgs = self._can.get_messages(scene_name, "pose", print_warnings=False)

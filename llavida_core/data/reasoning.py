@@ -31,6 +31,20 @@ from llavida_core.errors import UserError
 from llavida_core.io import write_json
 
 API_KEY_ENV = "OPENAI_API_KEY"
+MAX_REPLY_BYTES = 4 * 2**20  # a chat completion of max_tokens is kilobytes; a 50 MB reply was read whole
+# Answer markup in a reply would close <think> early and plant a trajectory in the stored label.
+ANSWER_MARKUP = re.compile(r"</?think>|</?prediction>|###")
+
+
+class _NoRedirect(urllib.request.HTTPRedirectHandler):
+    """A redirect would re-send the Authorization header to wherever it points: refuse it."""
+
+    def redirect_request(self, req, fp, code, msg, headers, newurl):
+        raise UserError(f"annotator server {req.full_url} redirected (HTTP {code}) to {newurl}: refusing, the API "
+                        f"key would follow; set base_url to the final address")
+
+
+_OPENER = urllib.request.build_opener(_NoRedirect)
 
 
 @dataclass
@@ -394,10 +408,12 @@ class ChatClient:
         cached = self.cache_dir / digest[:2] / f"{digest}.json"
         if cached.is_file():
             try:
-                self.stats.cache_hits += 1
-                return json.loads(cached.read_text(encoding="utf-8"))["content"]
-            except (json.JSONDecodeError, KeyError):
-                self.stats.cache_hits -= 1  # a broken cache entry is refetched
+                content = json.loads(cached.read_text(encoding="utf-8"))["content"]
+                if isinstance(content, str):
+                    self.stats.cache_hits += 1
+                    return content
+            except (json.JSONDecodeError, KeyError, TypeError, UnicodeDecodeError):
+                pass  # a broken cache entry is refetched
         content = self._post(raw)
         write_json(cached, {"model": self.options.model, "content": content})
         return content
@@ -423,16 +439,24 @@ class ChatClient:
                 "Content-Type": "application/json", "Authorization": f"Bearer {self._key}"})
             self.stats.requests += 1
             try:
-                with urllib.request.urlopen(req, timeout=self.options.timeout_s) as resp:
-                    payload = json.loads(resp.read().decode("utf-8"))
-                return payload["choices"][0]["message"]["content"] or ""
+                with _OPENER.open(req, timeout=self.options.timeout_s) as resp:
+                    body = resp.read(MAX_REPLY_BYTES + 1)
+                if len(body) > MAX_REPLY_BYTES:
+                    raise UserError(f"annotator reply from {url} is over {MAX_REPLY_BYTES // 2**20} MB: refusing it")
+                payload = json.loads(body.decode("utf-8"))
+                content = payload["choices"][0]["message"]["content"]
+                if content is None:
+                    return ""
+                if not isinstance(content, str):
+                    raise TypeError("content is not a string")
+                return content
             except urllib.error.HTTPError as err:
                 last = f"HTTP {err.code}"
                 if err.code != 429 and err.code < 500:
                     raise UserError(f"annotator request to {url} failed: HTTP {err.code} {err.reason}") from None
             except (urllib.error.URLError, TimeoutError, ConnectionError) as err:
                 last = f"{type(err).__name__}: {getattr(err, 'reason', err)}"
-            except (json.JSONDecodeError, KeyError, IndexError, TypeError):
+            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, IndexError, TypeError):
                 last = "a response that is not a chat completion"
         raise UserError(f"annotator request to {url} failed after {self.options.max_retries + 1} tries ({last})")
 
@@ -455,6 +479,9 @@ class OpenAIAnnotator(Annotator):
     def annotate(self, inp: AnnotatorInput) -> Reasoning:
         self.stats.annotated += 1
         text = self.client.complete(generation_messages(inp, self.options.add_images)).strip()
+        if ANSWER_MARKUP.search(text):  # never stored, whatever on_rejected says
+            self.stats.rejected += 1
+            return Reasoning(None, self.name, accepted=False)
         verdict_text = self.client.complete(verification_messages(inp, text, self.options.add_images))
         verdict, conf = parse_verdict(verdict_text)
         ok = accept(verdict, inp.meta_actions_cumulative)

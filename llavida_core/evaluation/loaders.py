@@ -22,6 +22,7 @@ from llavida_core.evaluation.safe_pickle import safe_load
 from llavida_core.io import read_json, read_jsonl
 
 ACCEPTED_SHAPES = ((6, 2), (12,), (1, 6, 2))
+MAX_COORD_M = 1e5  # a waypoint 100 km away is garbage; squaring 1e308 gave Infinity in OUT.json
 
 
 def _from_rows(rows: list, path: Path) -> dict:
@@ -78,6 +79,9 @@ def coerce_prediction(token: str, value) -> tuple[np.ndarray | None, list | None
     """
     if isinstance(value, ParsedAnswer):
         return value.trajectory, value.meta_actions, value.reason
+    if not _numeric(value):  # np.asarray would read "1.5" and True as numbers
+        raise UserError(f"prediction for token {token} is not a numeric (6, 2) array (strings, booleans or "
+                        f"another shape)")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (ValueError, TypeError):
@@ -87,4 +91,16 @@ def coerce_prediction(token: str, value) -> tuple[np.ndarray | None, list | None
                         f"(1, 6, 2)")
     if not np.isfinite(arr).all():
         raise UserError(f"prediction for token {token} holds a non-finite number")
+    if np.abs(arr).max() > MAX_COORD_M:
+        raise UserError(f"prediction for token {token} has a coordinate beyond {MAX_COORD_M:g} m")
     return arr.reshape(6, 2), None, None
+
+
+def _numeric(value, depth: int = 0) -> bool:
+    """Numbers all the way down: lists/tuples of int/float (not bool), or a numeric numpy array. At most 3
+    levels of at most 12 items (every accepted shape fits), so a shared-reference bomb is not walked."""
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind in "iuf" and value.size <= 12
+    if isinstance(value, (list, tuple)):
+        return depth < 3 and len(value) <= 12 and all(_numeric(v, depth + 1) for v in value)
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))

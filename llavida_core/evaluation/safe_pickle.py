@@ -84,18 +84,50 @@ class RestrictedUnpickler(pickle.Unpickler):
             f"refusing global {module}.{name}: only numpy arrays, dicts, lists and scalars are allowed")
 
 
-def _resolve(obj):
-    if isinstance(obj, _PendingArray):
-        if obj.value is None:
-            raise pickle.UnpicklingError("numpy array without its data")
-        return obj.value
-    if isinstance(obj, dict):
-        return {k: _resolve(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_resolve(v) for v in obj]
-    if isinstance(obj, tuple):
-        return tuple(_resolve(v) for v in obj)
-    return obj
+MAX_DEPTH = 32  # containers inside containers; the formats we read nest 3 deep
+MAX_NODES = 2_000_000  # distinct containers and arrays
+
+
+class _Resolver:
+    """Replaces pending arrays by arrays, resolving each container **once** (a memo by identity).
+
+    Resolving memo-shared objects as a tree let a 427-byte pickle cost 843 MB and a 1.1 KB one never
+    return; a container that contains itself raised RecursionError. Shared objects stay shared (as pickle
+    made them); cycles, depth and the node count are refused with an UnpicklingError.
+    """
+
+    def __init__(self):
+        self.done: dict[int, object] = {}
+        self.active: set[int] = set()
+        self.keep: list = []  # keeps ids stable while resolving
+
+    def __call__(self, obj, depth: int = 0):
+        if isinstance(obj, _PendingArray):
+            if obj.value is None:
+                raise pickle.UnpicklingError("numpy array without its data")
+            return obj.value
+        if not isinstance(obj, (dict, list, tuple)):
+            return obj
+        key = id(obj)
+        if key in self.done:
+            return self.done[key]
+        if key in self.active:
+            raise pickle.UnpicklingError("a container contains itself (self-referencing pickle)")
+        if depth >= MAX_DEPTH:
+            raise pickle.UnpicklingError(f"containers nested deeper than {MAX_DEPTH}")
+        if len(self.done) >= MAX_NODES:
+            raise pickle.UnpicklingError(f"more than {MAX_NODES} containers")
+        self.active.add(key)
+        self.keep.append(obj)
+        if isinstance(obj, dict):
+            out = {k: self(v, depth + 1) for k, v in obj.items()}
+        elif isinstance(obj, list):
+            out = [self(v, depth + 1) for v in obj]
+        else:
+            out = tuple(self(v, depth + 1) for v in obj)
+        self.active.discard(key)
+        self.done[key] = out
+        return out
 
 
 def safe_load(path, array_hook: Callable[[np.ndarray], object] | None = None, what: str = "pickle"):
@@ -106,7 +138,7 @@ def safe_load(path, array_hook: Callable[[np.ndarray], object] | None = None, wh
     try:
         with open(path, "rb") as f:
             obj = RestrictedUnpickler(f, array_hook).load()
-        return _resolve(obj)
+        return _Resolver()(obj)
     except pickle.UnpicklingError as err:
         raise UserError(f"{path}: {err}") from None
     except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, MemoryError) as err:

@@ -77,10 +77,12 @@ def select_samples(dataset, split: str, tokens: list[str] | None) -> list:
 
 
 def check_model_options(model_dir, dataset) -> None:
-    """Exit 2 when the model was trained with other prompt options (layout, views, ...) than the data."""
-    from llavida_core.training.checkpoints import check_options
+    """Exit 2 when the model was trained with other prompt options (layout, views, ...) than the data, or
+    its weight files are not the ones llavida saved."""
+    from llavida_core.training.checkpoints import check_digests, check_options
 
     check_options(model_dir, dict(dataset.metadata.get("options", {})))
+    check_digests(model_dir)
 
 
 def encode_prompt(loaded, sample, mode: str):

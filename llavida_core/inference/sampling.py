@@ -33,35 +33,46 @@ def _prefix_cache(loaded, prefix_cache):
     return prefix_cache or None
 
 
+def _my_batches(n: int, size: int, shard: tuple[int, int]) -> list[tuple[int, range]]:
+    """The batches of ``shard = (rank, world)``: every world-th one, so the batches (and their seeds) are
+    the one-process batches whatever the number of processes."""
+    rank, world = shard
+    return [(b, idx) for b, idx in _batches(n, size) if b % world == rank]
+
+
 def sample_answers(loaded, encoded_prompts: list, k: int, temperature: float, max_new_tokens: int, seed: int,
                    *, batch_size: int = 1, top_p: float = 1.0, prefix: str = "", desc: str = "sampling",
-                   prefix_cache: PrefixCache | bool = True) -> list[list[str]]:
+                   prefix_cache: PrefixCache | bool = True, shard: tuple[int, int] = (0, 1)) -> list:
     """``k`` sampled answers per encoded prompt (a list of ``k`` strings each, ``prefix`` included).
 
     Seeding as the naive sampler: ``torch.manual_seed(seed * 1_000_003 + batch index)`` per batch of
     ``batch_size`` prompts. ``prefix_cache``: also reuse the constant text prefix across prompts (a
-    :class:`PrefixCache`, ``True`` for a fresh one, ``False`` for none).
+    :class:`PrefixCache`, ``True`` for a fresh one, ``False`` for none). ``shard = (rank, world)``: only this
+    process's batches; the other prompts get ``None`` (:func:`llavida_core.training.pipeline.gather_merge`).
     """
     import torch
 
     cache = _prefix_cache(loaded, prefix_cache)
-    out: list[list[str]] = []
-    for b, idx in _tqdm(list(_batches(len(encoded_prompts), batch_size)), desc=desc, unit="batch"):
+    out: list = [None] * len(encoded_prompts)
+    for b, idx in _tqdm(_my_batches(len(encoded_prompts), batch_size, shard), desc=desc, unit="batch"):
         torch.manual_seed(seed * 1_000_003 + b)
         gen = generate(loaded, [encoded_prompts[i] for i in idx], max_new_tokens=max_new_tokens, do_sample=True,
                        temperature=temperature, top_p=top_p, expand=k, prefix_cache=cache)
         texts = decode_texts(loaded, gen.tokens)
-        for j in range(len(idx)):
-            out.append([prefix + t for t in texts[j * k:(j + 1) * k]])
+        for j, i in enumerate(idx):
+            out[i] = [prefix + t for t in texts[j * k:(j + 1) * k]]
     return out
 
 
 def greedy_answers(loaded, encoded_prompts: list, max_new_tokens: int, *, batch_size: int = 8, prefix: str = "",
-                   desc: str = "predicting", prefix_cache: PrefixCache | bool = True) -> list[str]:
-    """One greedy answer per encoded prompt (``prefix`` included); a drop-in for the training module's."""
+                   desc: str = "predicting", prefix_cache: PrefixCache | bool = True,
+                   shard: tuple[int, int] = (0, 1)) -> list:
+    """One greedy answer per encoded prompt (``prefix`` included); a drop-in for the training module's.
+    ``shard`` as in :func:`sample_answers`."""
     cache = _prefix_cache(loaded, prefix_cache)
-    out: list[str] = []
-    for _, idx in _tqdm(list(_batches(len(encoded_prompts), batch_size)), desc=desc, unit="batch"):
+    out: list = [None] * len(encoded_prompts)
+    for _, idx in _tqdm(_my_batches(len(encoded_prompts), batch_size, shard), desc=desc, unit="batch"):
         gen = generate(loaded, [encoded_prompts[i] for i in idx], max_new_tokens=max_new_tokens, prefix_cache=cache)
-        out.extend(prefix + t for t in decode_texts(loaded, gen.tokens))
+        for i, text in zip(idx, decode_texts(loaded, gen.tokens)):
+            out[i] = prefix + text
     return out

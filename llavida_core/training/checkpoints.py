@@ -30,7 +30,33 @@ def save_model(loaded, directory, *, backbone: str, data_options: dict, stage: s
         loaded.model = model
     loaded.save(directory, dtype=dtype)
     write_json(directory / TRAINING_FILE, {"backbone": backbone, "stage": stage,
-                                           "data_options": data_options, **(extra or {})})
+                                           "data_options": data_options, **(extra or {}),
+                                           "weights_sha256": weight_digests(directory)})
+
+
+def weight_digests(directory) -> dict[str, str]:
+    """sha256 of each weight file (``*.safetensors``, ``*.bin``) of a saved model, by file name."""
+    import hashlib
+
+    out = {}
+    for path in sorted(Path(directory).iterdir()):
+        if path.suffix in (".safetensors", ".bin") and path.is_file():
+            with open(path, "rb") as f:
+                out[path.name] = hashlib.file_digest(f, "sha256").hexdigest()
+    return out
+
+
+def check_digests(model_dir) -> None:
+    """The weight files are the ones the stage saved (zeroed or swapped same-size files loaded silently)."""
+    info = training_options(model_dir)
+    recorded = (info or {}).get("weights_sha256")
+    if not recorded:
+        return  # not saved by llavida, or by a version before the digests
+    now = weight_digests(model_dir)
+    for name, digest in recorded.items():
+        if now.get(name) != digest:
+            raise UserError(f"{Path(model_dir) / name}: does not match the sha256 recorded when it was saved "
+                            f"({TRAINING_FILE}): the file was changed or damaged; rerun the stage")
 
 
 def training_options(model_dir) -> dict | None:

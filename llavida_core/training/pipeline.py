@@ -67,6 +67,17 @@ def barrier() -> None:
         PartialState().wait_for_everyone()
 
 
+def gather_merge(part: list) -> list:
+    """Each process's list (its items set, the others ``None``) merged into the full list on every process."""
+    if world() == 1:
+        return part
+    import torch.distributed as dist
+
+    parts: list = [None] * world()
+    dist.all_gather_object(parts, part)
+    return [next((p[i] for p in parts if p[i] is not None), None) for i in range(len(part))]
+
+
 def parse_stages(text: str | None) -> list[str]:
     if not text:
         return list(STAGES)
@@ -128,7 +139,7 @@ StageFn = Callable[[Context], None]
 
 class Pipeline:
     def __init__(self, run_dir, config: RunConfig, stages: dict[str, StageFn], *,
-                 distributed: tuple[str, ...] = ("sft", "tpo")):
+                 distributed: tuple[str, ...] = ("sft", "pairs", "tpo")):
         self.ctx = Context(Path(run_dir), config)
         self.stages = stages
         self.distributed = distributed
@@ -146,8 +157,21 @@ class Pipeline:
             write_text(path, dump_yaml(self.ctx.config))
 
     def run(self, names: list[str], *, log: Callable[[str], None] = print) -> dict[str, str]:
-        """Run the named stages in order; returns ``{stage: "done"|"skipped"}``."""
+        """Run the named stages in order; returns ``{stage: "done"|"skipped"}``. The main process holds
+        ``RUN/.lock`` meanwhile: a second ``llavida train`` on the same run directory is refused."""
+        from contextlib import nullcontext
+
+        from llavida_core.io import exclusive_lock
+
+        if self.ctx.run_dir.exists() and not self.ctx.run_dir.is_dir():
+            raise UserError(f"--output {self.ctx.run_dir} is a file, not a run directory")
         self.ctx.run_dir.mkdir(parents=True, exist_ok=True)
+        lock = exclusive_lock(self.ctx.run_dir / ".lock", f"run directory {self.ctx.run_dir}") if is_main() \
+            else nullcontext()
+        with lock:
+            return self._run(names, log)
+
+    def _run(self, names: list[str], log: Callable[[str], None]) -> dict[str, str]:
         self.write_config()
         barrier()
         status = {}

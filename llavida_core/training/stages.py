@@ -137,12 +137,13 @@ class Runtime:
         return base
 
     def load_stage_model(self, stage: str):
-        from llavida_core.training.checkpoints import check_options
+        from llavida_core.training.checkpoints import check_digests, check_options
 
         model_dir = self.ctx.final(stage) / "model"
         if not model_dir.is_dir():
             raise UserError(f"{model_dir} not found: run the {stage} stage first")
         check_options(model_dir, self.dataset().options)
+        check_digests(model_dir)
         return self.backbone.load(str(model_dir), self.backbone_options)
 
     def reward(self):
@@ -205,3 +206,19 @@ def make_pipeline(run_dir, config: RunConfig, registry, *, callbacks: dict | Non
                                           "eval": run_eval})
     pipeline.ctx.state["runtime"] = Runtime(pipeline.ctx, registry, callbacks=callbacks)
     return pipeline
+
+
+def run_recipe(run_dir, cfg: RunConfig, registry, names, *, callbacks=None) -> dict:
+    """The stages ``names`` of ``llavida train`` in ``run_dir`` (progress on stderr from the main process)."""
+    import sys
+
+    def log(msg: str) -> None:
+        if is_main():
+            print(msg, file=sys.stderr, flush=True)
+
+    pipeline = make_pipeline(Path(run_dir), cfg, registry, callbacks=callbacks)
+    status = pipeline.run(names, log=log)
+    report = Path(run_dir) / "eval" / "report.md"
+    if "eval" in names and report.is_file() and is_main():
+        print(f"report: {report}")
+    return status

@@ -50,6 +50,7 @@ def run_pairs(ctx) -> None:
     # Shared-prefix sampling: each prompt is prefilled once and its cache expanded K ways (the same samples as
     # generate(num_return_sequences=K) in float64; tests/test_inference_sampling.py).
     from llavida_core.inference.sampling import sample_answers
+    from llavida_core.training.pipeline import gather_merge, is_main, rank, world
     from llavida_core.training.sampling import encode_prompts
 
     cfg, rt = ctx.config, ctx.state["runtime"]
@@ -57,16 +58,21 @@ def run_pairs(ctx) -> None:
     prompts = pick_prompts(rt.samples("train"), cfg.tpo.max_prompts, cfg.seed)
     encoded, prefix = encode_prompts(ref, prompts, direct_prefill=False)
     t0 = time.perf_counter()
-    texts = sample_answers(ref, encoded, cfg.tpo.k, cfg.tpo.temperature, cfg.tpo.max_new_tokens, cfg.seed,
-                           batch_size=cfg.tpo.sample_batch, top_p=cfg.tpo.top_p, prefix=prefix,
-                           desc=f"sampling K={cfg.tpo.k}")
+    # Every process samples its share of the batches (the same batches and seeds as one process), then all
+    # gather; only the main process scores and writes.
+    shard = (rank(), world())
+    texts = gather_merge(sample_answers(ref, encoded, cfg.tpo.k, cfg.tpo.temperature, cfg.tpo.max_new_tokens,
+                                        cfg.seed, batch_size=cfg.tpo.sample_batch, top_p=cfg.tpo.top_p,
+                                        prefix=prefix, desc=f"sampling K={cfg.tpo.k}", shard=shard))
     greedy = [None] * len(prompts)
     if cfg.tpo.rejected == "greedy":
-        from llavida_core.training.sampling import greedy_answers
+        from llavida_core.inference.sampling import greedy_answers
 
-        greedy = greedy_answers(ref, encoded, cfg.tpo.max_new_tokens, batch_size=cfg.tpo.sample_batch,
-                                prefix=prefix, desc="greedy answers")
+        greedy = gather_merge(greedy_answers(ref, encoded, cfg.tpo.max_new_tokens, batch_size=cfg.tpo.sample_batch,
+                                             prefix=prefix, desc="greedy answers", shard=shard))
     seconds = time.perf_counter() - t0
+    if not is_main():
+        return
     reward = rt.reward()
     rows, drops, all_samples = [], {}, []
     for s, ts, g in zip(prompts, texts, greedy):

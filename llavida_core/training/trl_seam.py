@@ -139,6 +139,16 @@ def parameter_groups(model, module_keys, *, lr_llm: float, lr_vision: float, lr_
             for part, ps in groups.items() if ps]
 
 
+def check_finite(loss, stage: str, step: int) -> None:
+    """Stop the stage when the loss is NaN or infinite: the weights are then garbage (a NaN gradient makes
+    NaN weights, so the next step's loss shows it too), and the Trainer would log 0.0 and "succeed"."""
+    if not bool(torch.isfinite(loss.detach()).all()):
+        from llavida_core.errors import UserError
+
+        raise UserError(f"{stage} step {step + 1}: the loss is {float(loss.detach())} (not finite); the weights "
+                        f"diverged: lower the learning rate or check the data")
+
+
 class _GroupedOptimizerMixin:
     """``create_optimizer`` with one learning rate per module part (the paper's LLM / vision rates)."""
 
@@ -193,6 +203,8 @@ class WeightedSFTTrainer(_GroupedOptimizerMixin, Trainer):
             loss = num / num_items_in_batch.to(num.device).clamp_min(1e-12) * self.accelerator.num_processes
         else:
             loss = num / den.clamp_min(1e-12)
+        if model.training:
+            check_finite(loss, "SFT", self.state.global_step)
         return (loss, outputs) if return_outputs else loss
 
     _span_stats: ClassVar[dict] = {}  # replaced per instance by make_trainer
@@ -228,6 +240,7 @@ class PairwiseDPOTrainer(_GroupedOptimizerMixin, Trainer):
         if self.rpo_alpha:
             loss = loss + self.rpo_alpha * chosen_nll(logps[:n], labels[:n])
         if model.training:
+            check_finite(loss, "TPO", self.state.global_step)
             margin = ((logps[:n] - logps[n:]) - (ref[:, 0] - ref[:, 1])).detach()
             self._pair_stats.append((float((margin > 0).float().mean()), float(margin.mean())))
         return (loss, outputs) if return_outputs else loss
