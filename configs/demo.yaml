@@ -3,7 +3,7 @@
 # regenerate with: python -c "from llavida_core.config import export_profile; print(export_profile('demo'), end='')"
 # Sized for 2 CPU cores: 120 synthetic scenes (only the front camera drawn), the front view, schema_first,
 # direct cm_fixed answers with the ego history and velocity in the same fixed-width cm steps, the brief
-# instruction, at most 2 objects in the prompt, batch 4 x 1600 steps at an lr that lets a randomly initialised
+# instruction, at most 2 objects in the prompt, batch 4 x 2000 steps at an lr that lets a randomly initialised
 # model learn, TPO on parsed pairs with an SFT term, token caps.
 # The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
 profile: demo
@@ -31,10 +31,10 @@ sft:
   lr_scheduler: cosine
   warmup_ratio: 0.03
   epochs: 50
-  max_steps: 1600
+  max_steps: 2000
   per_device_batch: 4
   global_batch: 4
-  save_steps: 800
+  save_steps: 1000
   save_total_limit: 2
   logging_steps: 50
   select: val_l2

@@ -183,7 +183,7 @@ PROFILES: dict[str, dict] = {
     # The README's main job on 2 CPU cores (<= 10 min with build and eval): the front view, schema_first,
     # direct cm_fixed answers after an ego state ending with the history and velocity in the same fixed-width
     # steps (constant velocity becomes a copy at a fixed distance: what made the tiny model plan), the brief
-    # instruction (75 instead of 365 constant tokens), batch 4 x 1600 steps (samples seen decide it on 2
+    # instruction (75 instead of 365 constant tokens), batch 4 x 2000 steps (samples seen decide it on 2
     # cores: docs/benchmarks.md "Recipe"), an lr that lets a random-initialised model learn.
     "demo": {
         "data": {
@@ -197,8 +197,8 @@ PROFILES: dict[str, dict] = {
         },
         "sft": {
             "lr_llm": 2e-3, "lr_vision": 2e-3, "lr_projector": 2e-3, "lr_scheduler": "cosine",
-            "warmup_ratio": 0.03, "epochs": 50, "max_steps": 1600, "per_device_batch": 4, "global_batch": 4,
-            "save_steps": 800, "save_total_limit": 2, "logging_steps": 50, "select": "val_l2",
+            "warmup_ratio": 0.03, "epochs": 50, "max_steps": 2000, "per_device_batch": 4, "global_batch": 4,
+            "save_steps": 1000, "save_total_limit": 2, "logging_steps": 50, "select": "val_l2",
             "select_max_samples": 32, "select_subset": "spread",
         },
         "tpo": {
@@ -322,7 +322,7 @@ PROFILE_HEADER = """\
 # regenerate with: python -c "from llavida_core.config import export_profile; print(export_profile('demo'), end='')"
 # Sized for 2 CPU cores: 120 synthetic scenes (only the front camera drawn), the front view, schema_first,
 # direct cm_fixed answers with the ego history and velocity in the same fixed-width cm steps, the brief
-# instruction, at most 2 objects in the prompt, batch 4 x 1600 steps at an lr that lets a randomly initialised
+# instruction, at most 2 objects in the prompt, batch 4 x 2000 steps at an lr that lets a randomly initialised
 # model learn, TPO on parsed pairs with an SFT term, token caps.
 # The paper's values stay the defaults (with --model). Use: llavida train ... --config configs/demo.yaml
 """
