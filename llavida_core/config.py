@@ -43,6 +43,14 @@ class DataConfig(_Strict):
     # validated against it when the build stage runs. Empty = the builder's (the paper's) defaults.
     options: dict[str, Any] = {}
 
+    @model_validator(mode="after")
+    def _rendered_views(self):
+        # Six-view prompts on blank cameras would train silently on nothing.
+        if self.dataroot is None and self.synthetic.render == "front" and self.options.get("views", "all") != "front":
+            raise ValueError("data.synthetic.render front draws only CAM_FRONT, but data.options.views is "
+                             f"{self.options.get('views', 'all')!r}; set views: front or render: all")
+        return self
+
 
 class LoraConfig(_Strict):
     r: int = Field(16, ge=1)

@@ -118,18 +118,24 @@ def write_jsonl(path, rows) -> None:
                 raise ValueError(f"{path}: refusing to write a non-finite number into JSON") from None
 
 
+def _parse(text: str, where: str):
+    try:
+        return loads(text)
+    except json.JSONDecodeError as err:
+        raise UserError(f"{where}: not valid JSON ({err.msg} at line {err.lineno}, column {err.colno})") from None
+    except DuplicateKeyError as err:
+        raise UserError(f"{where}: not valid JSON ({err})") from None
+
+
 def read_json(path, what: str = "file"):
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{what} not found: {path}")
     try:
-        return loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise UserError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
-    except DuplicateKeyError as err:
-        raise UserError(f"{path}: not valid JSON ({err})") from None
+        text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:
         raise UserError(f"{path}: not UTF-8 text") from None
+    return _parse(text, str(path))
 
 
 def read_jsonl(path, what: str = "file") -> list:
@@ -140,14 +146,8 @@ def read_jsonl(path, what: str = "file") -> list:
     try:
         with open(path, encoding="utf-8") as f:
             for lineno, line in enumerate(f, 1):
-                if not line.strip():
-                    continue
-                try:
-                    rows.append(loads(line))
-                except json.JSONDecodeError as err:
-                    raise UserError(f"{path}:{lineno}: not valid JSON ({err.msg})") from None
-                except DuplicateKeyError as err:
-                    raise UserError(f"{path}:{lineno}: not valid JSON ({err})") from None
+                if line.strip():
+                    rows.append(_parse(line, f"{path}:{lineno}"))
     except UnicodeDecodeError:
         raise UserError(f"{path}: not UTF-8 text") from None
     return rows

@@ -145,3 +145,10 @@ def test_a_second_writer_of_a_run_or_dataset_directory_is_refused(tmp_path, caps
     (tmp_path / "file").write_text("x")
     code, err = _train(["--output", str(tmp_path / "file")], capsys)
     assert code == 2 and "is a file, not a run directory" in err
+
+
+def test_front_only_rendering_needs_front_view_prompts(tmp_path, capsys):
+    config = tmp_path / "run.yaml"
+    config.write_text("data:\n  synthetic:\n    render: front\n  options:\n    views: all\n")
+    code, err = _train(["--config", str(config), "--output", str(tmp_path / "run")], capsys)
+    assert code == 2 and "render front draws only CAM_FRONT" in err

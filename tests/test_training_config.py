@@ -32,11 +32,11 @@ def test_yaml_round_trip(tmp_path):
 
 def test_layers_merge_in_order(tmp_path):
     f = tmp_path / "run.yaml"
-    f.write_text(yaml.safe_dump({"sft": {"lr_llm": 1e-4}, "data": {"options": {"views": "all"}}, "seed": 7}))
+    f.write_text(yaml.safe_dump({"sft": {"lr_llm": 1e-4}, "data": {"options": {"max_objects": 5}}, "seed": 7}))
     c = resolve(file=f, overrides={"backbone": "qwen25vl", "preset": "tiny", "seed": 9})
     assert c.sft.lr_llm == 1e-4  # file over profile
     assert c.sft.max_steps == PROFILES["demo"]["sft"]["max_steps"]  # profile kept where the file is silent
-    assert c.data.options["views"] == "all" and c.data.options["layout"] == "schema_first"
+    assert c.data.options["max_objects"] == 5 and c.data.options["layout"] == "schema_first"
     assert c.seed == 9  # flags over the file
 
 
