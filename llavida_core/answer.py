@@ -279,6 +279,18 @@ def parse_answer(text: str) -> ParsedAnswer:
     if not isinstance(text, str):
         return ParsedAnswer(None, None, f"answer is {type(text).__name__}, not text")
     if "3-second trajectory:" not in text and COMPACT_HEADER in text:
-        return _parse_compact(text)
+        return _finite(_parse_compact(text))
     traj, reason = _parse_trajectory(text)
-    return ParsedAnswer(traj, _parse_actions(text), reason)
+    return _finite(ParsedAnswer(traj, _parse_actions(text), reason))
+
+
+MAX_COORD_M = 1e5  # beyond 100 km a waypoint is garbage; `1e999` parses as inf and made the metrics Infinity
+
+
+def _finite(parsed: ParsedAnswer) -> ParsedAnswer:
+    """An answer whose waypoints are not finite numbers within MAX_COORD_M is unparsed, with the reason."""
+    t = parsed.trajectory
+    if t is not None and not (np.isfinite(t).all() and np.abs(t).max() <= MAX_COORD_M):
+        return ParsedAnswer(None, parsed.meta_actions, f"a waypoint is not finite or beyond {MAX_COORD_M:g} m",
+                            parsed.format)
+    return parsed

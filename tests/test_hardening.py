@@ -152,3 +152,52 @@ def test_front_only_rendering_needs_front_view_prompts(tmp_path, capsys):
     config.write_text("data:\n  synthetic:\n    render: front\n  options:\n    views: all\n")
     code, err = _train(["--config", str(config), "--output", str(tmp_path / "run")], capsys)
     assert code == 2 and "render front draws only CAM_FRONT" in err
+
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_number = st.one_of(st.floats(allow_nan=True, allow_infinity=True).map(repr), st.sampled_from(["1e999", "-1e400", "1e5",
+                                                                                                "100001", "nan"]))
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.lists(st.tuples(_number, _number), min_size=6, max_size=6), st.text(max_size=40))
+def test_a_parsed_trajectory_is_always_finite_and_bounded(points, noise):
+    from llavida_core.answer import MAX_COORD_M, parse_answer
+
+    text = noise + "### 3-second trajectory: [" + ", ".join(f"({x}, {y})" for x, y in points) + "]"
+    parsed = parse_answer(text)
+    if parsed.trajectory is not None:
+        assert parsed.trajectory.shape == (6, 2) and np.isfinite(parsed.trajectory).all()
+        assert np.abs(parsed.trajectory).max() <= MAX_COORD_M
+    else:
+        assert parsed.reason
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.binary(max_size=300))
+def test_the_restricted_unpickler_fails_only_with_one_line(tmp_path_factory, data):
+    import pickle
+
+    from llavida_core.evaluation.safe_pickle import safe_load
+
+    path = tmp_path_factory.mktemp("p") / "x.pkl"
+    for payload in (data, pickle.PROTO + bytes([4]) + data):  # raw bytes, and bytes after a valid header
+        path.write_bytes(payload)
+        try:
+            safe_load(path)
+        except UserError as err:
+            assert "\n" not in str(err)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.binary(max_size=200))
+def test_the_json_readers_fail_only_with_one_line(tmp_path_factory, data):
+    path = tmp_path_factory.mktemp("j") / "x.json"
+    path.write_bytes(data)
+    for reader in (read_json, read_jsonl):
+        try:
+            reader(path)
+        except UserError as err:
+            assert "\n" not in str(err)

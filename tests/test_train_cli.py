@@ -291,3 +291,36 @@ def test_report_to_tensorboard_logs_the_loss_parts_and_tpo_margins(run_dir, tmp_
     # Loggers only watch a run: the same run without them is the same run (its stages are skipped).
     code, err = _exit_code([*argv, "--stages", "build,sft,pairs,tpo"], capsys)
     assert code in (0, None) and "[sft] complete, skipped" in err and "[tpo] complete, skipped" in err
+
+
+def test_tpo_killed_while_writing_a_checkpoint_resumes_and_matches(run_dir, tmp_path, capsys):
+    """TPO (hand-made pairs) killed after checkpoint-2 was written, its trainer_state.json cut short as by a
+    kill mid-save: the rerun skips it, resumes from checkpoint-1 and ends with the uninterrupted weights."""
+    from llavida_core.training.pipeline import config_digest
+    from llavida_core.training.stages import run_recipe
+    from llavida_core.training.trl_seam import StopAfterSteps
+
+    cfg = resolve(overrides={"backbone": "qwen25vl", "preset": "test"})
+    dests = []
+    for name in ("whole", "killed"):
+        dest = _copy_built(run_dir, tmp_path / name)
+        shutil.copytree(run_dir / "sft", dest / "sft")
+        _hand_made_pairs(dest)
+        (dest / "pairs" / "COMPLETE").write_text(json.dumps({"stage": "pairs", "config": config_digest(cfg, "pairs")}))
+        dests.append(dest)
+    whole, killed = dests
+    stages = ["build", "sft", "pairs", "tpo"]
+    run_recipe(whole, cfg, load_registry(), stages)
+    steps = cfg.tpo.max_steps
+    with pytest.raises(KeyboardInterrupt):
+        run_recipe(killed, cfg, load_registry(), stages, callbacks={"tpo": [StopAfterSteps(steps)]})
+    state = killed / ".partial" / "tpo" / "trainer" / f"checkpoint-{steps}" / "trainer_state.json"
+    state.write_text(state.read_text()[:40])
+    assert run_recipe(killed, cfg, load_registry(), stages)["tpo"] == "done"
+    assert "skipping incomplete checkpoint" in capsys.readouterr().err
+    summary = json.loads((killed / "tpo" / "train_summary.json").read_text())
+    assert summary["resumed_from"] == "checkpoint-1" and summary["steps"] == steps
+    a, b = _weights(killed / "tpo" / "model"), _weights(whole / "tpo" / "model")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.allclose(a[key], b[key], atol=1e-6), key

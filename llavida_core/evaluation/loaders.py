@@ -15,14 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from llavida_core.answer import ParsedAnswer, parse_answer
+from llavida_core.answer import MAX_COORD_M, ParsedAnswer, parse_answer
 from llavida_core.errors import UserError
 from llavida_core.evaluation.groundtruth import load_gt  # noqa: F401  (re-exported: one place to import from)
 from llavida_core.evaluation.safe_pickle import safe_load
 from llavida_core.io import read_json, read_jsonl
 
 ACCEPTED_SHAPES = ((6, 2), (12,), (1, 6, 2))
-MAX_COORD_M = 1e5  # a waypoint 100 km away is garbage; squaring 1e308 gave Infinity in OUT.json
 
 
 def _from_rows(rows: list, path: Path) -> dict:

@@ -140,6 +140,8 @@ def safe_load(path, array_hook: Callable[[np.ndarray], object] | None = None, wh
             obj = RestrictedUnpickler(f, array_hook).load()
         return _Resolver()(obj)
     except pickle.UnpicklingError as err:
-        raise UserError(f"{path}: {err}") from None
-    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, MemoryError) as err:
-        raise UserError(f"{path}: not a readable pickle of numpy arrays ({type(err).__name__}: {err})") from None
+        raise UserError(f"{path}: {' '.join(str(err).split())}") from None
+    except (EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError, MemoryError, OverflowError,
+            UnicodeDecodeError, RecursionError) as err:
+        raise UserError(f"{path}: not a readable pickle of numpy arrays ({type(err).__name__}: "
+                        f"{' '.join(str(err).split())})") from None
