@@ -43,7 +43,7 @@ sft:
 tpo:
   lr_llm: 3.0e-05
   lr_projector: 3.0e-05
-  epochs: 2
+  epochs: 3
   per_device_batch: 2
   global_batch: 4
   k: 8

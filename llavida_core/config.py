@@ -214,7 +214,7 @@ PROFILES: dict[str, dict] = {
             # more (rejected: greedy, min_gap_m; unparsed samples skipped), the SFT term on y+ (rpo_alpha), a
             # small lr: the paper's pairs (unparsed y-, tau 1.0) and lr 1e-4 made the tiny planner worse or
             # noisier, worst-sample y- moved it both ways (docs/benchmarks.md "Recipe").
-            "lr_llm": 3e-5, "lr_projector": 3e-5, "epochs": 2, "per_device_batch": 2, "global_batch": 4,
+            "lr_llm": 3e-5, "lr_projector": 3e-5, "epochs": 3, "per_device_batch": 2, "global_batch": 4,
             "k": 8, "temperature": 0.7, "max_new_tokens": 100, "sample_batch": 8, "max_prompts": 96,
             "unparsed": "skip", "min_gap_m": 0.2, "rpo_alpha": 1.0, "rejected": "greedy", "save_steps": 50,
             "logging_steps": 5,
