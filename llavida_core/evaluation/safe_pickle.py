@@ -99,7 +99,6 @@ class _Resolver:
     def __init__(self):
         self.done: dict[int, object] = {}
         self.active: set[int] = set()
-        self.keep: list = []  # keeps ids stable while resolving
 
     def __call__(self, obj, depth: int = 0):
         if isinstance(obj, _PendingArray):
@@ -117,8 +116,7 @@ class _Resolver:
             raise pickle.UnpicklingError(f"containers nested deeper than {MAX_DEPTH}")
         if len(self.done) >= MAX_NODES:
             raise pickle.UnpicklingError(f"more than {MAX_NODES} containers")
-        self.active.add(key)
-        self.keep.append(obj)
+        self.active.add(key)  # ids stay valid: the unpickled root keeps every container alive
         if isinstance(obj, dict):
             out = {k: self(v, depth + 1) for k, v in obj.items()}
         elif isinstance(obj, list):
