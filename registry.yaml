@@ -7,6 +7,8 @@ plugins:
       - {kind: tiler, name: anyres_2x2_pool2}
       - {kind: tiler, name: identity}
       - {kind: reward, name: l2}
+      - {kind: reward, name: collision}
+      - {kind: reward, name: format}
   llava_next:
     module: llavida_plugins.llava_next
     provides:

@@ -57,6 +57,18 @@ tpo:
   rejected: greedy
   save_steps: 50
   logging_steps: 5
+grpo:
+  lr_llm: 3.0e-05
+  lr_projector: 3.0e-05
+  epochs: 2
+  per_device_batch: 4
+  global_batch: 4
+  group_size: 8
+  temperature: 0.7
+  max_new_tokens: 100
+  max_prompts: 96
+  save_steps: 12
+  logging_steps: 4
 eval:
   max_new_tokens: 100
   batch_size: 16

@@ -15,7 +15,7 @@ all parse through :func:`parse_answer`.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -183,6 +183,7 @@ class ParsedAnswer:
     meta_actions: list[tuple[str, str]] | None
     reason: str | None  # why the trajectory could not be parsed; None when it was
     format: str = "canonical"
+    text: str | None = field(default=None, repr=False, compare=False)  # the answer as given (rewards may read it)
 
     @property
     def ok(self) -> bool:
@@ -279,9 +280,12 @@ def parse_answer(text: str) -> ParsedAnswer:
     if not isinstance(text, str):
         return ParsedAnswer(None, None, f"answer is {type(text).__name__}, not text")
     if "3-second trajectory:" not in text and COMPACT_HEADER in text:
-        return _finite(_parse_compact(text))
-    traj, reason = _parse_trajectory(text)
-    return _finite(ParsedAnswer(traj, _parse_actions(text), reason))
+        parsed = _finite(_parse_compact(text))
+    else:
+        traj, reason = _parse_trajectory(text)
+        parsed = _finite(ParsedAnswer(traj, _parse_actions(text), reason))
+    parsed.text = text
+    return parsed
 
 
 MAX_COORD_M = 1e5  # beyond 100 km a waypoint is garbage; `1e999` parses as inf and made the metrics Infinity

@@ -16,7 +16,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from llavida_core.errors import UserError
 
-STAGES = ("build", "sft", "pairs", "tpo", "eval")
+STAGES = ("build", "sft", "pairs", "tpo", "grpo", "eval")
+# What `llavida train` runs without --stages: the paper's recipe (GRPO is opt-in: --stages build,sft,grpo,eval).
+DEFAULT_STAGES = ("build", "sft", "pairs", "tpo", "eval")
 SCHEMA_VERSION = 1
 
 
@@ -145,6 +147,54 @@ class TPOConfig(TrainCommon):
         return self
 
 
+class GRPOConfig(TrainCommon):
+    """Online RL from the selected SFT checkpoint (not in the paper; beside TPO, docs/recipe.md "GRPO").
+
+    Each optimizer step takes ``global_batch`` training prompts, samples ``group_size`` answers per prompt
+    from the current policy, scores them with the run's ``rewards``, and takes the clipped policy-gradient
+    step on the group-normalised advantages with a KL penalty (β) to the SFT reference."""
+
+    lr_vision: float = Field(0.0, ge=0)
+    epochs: float = Field(1, gt=0)
+    freeze_vision: bool = True
+    group_size: int = Field(8, ge=2)  # G answers per prompt
+    beta: float = Field(0.04, ge=0)  # KL(π || π_ref) weight (k3 estimator per token); 0 = no reference
+    clip_eps: float = Field(0.2, gt=0, lt=1)  # PPO clip of the ratio π / π_old
+    # Optimizer steps per sampled batch (μ): 1 = on-policy (the ratio is 1, the clip inactive); more reuse a
+    # batch's samples for μ steps, the clip keeping later steps near the sampling policy.
+    iterations: int = Field(1, ge=1)
+    temperature: float = Field(1.0, gt=0)
+    top_p: float = Field(1.0, gt=0, le=1)
+    max_new_tokens: int = Field(1024, ge=8)
+    max_prompts: int | None = Field(None, ge=1)  # cap on the training prompts used; None = all
+    # Reward of an answer the rewards cannot score (no trajectory): its group's lowest score minus this
+    # (it ranks worst, as in TPO's pairs).
+    unparsed_penalty: float = Field(1.0, ge=0)
+    # GRPO's group normalisation: advantages = (r - mean) / std (``std``) or r - mean (``none``, Dr. GRPO).
+    scale_rewards: Literal["std", "none"] = "std"
+
+    @model_validator(mode="after")
+    def _grpo(self):
+        if self.finetune == "qlora":
+            raise ValueError("grpo.finetune qlora is not supported (the SFT model is the reference); use lora")
+        if self.freeze_vision is False and self.lr_vision == 0:
+            raise ValueError("grpo.freeze_vision is false but grpo.lr_vision is 0")
+        if self.max_length is not None:
+            raise ValueError("grpo.max_length is not used (answers are capped by grpo.max_new_tokens); leave it unset")
+        if self.iterations > 1 and self.save_steps % self.iterations:
+            raise ValueError(f"grpo.save_steps ({self.save_steps}) must be a multiple of grpo.iterations "
+                             f"({self.iterations}): a resume starts a new sampled batch")
+        return self
+
+
+class RewardTerm(_Strict):
+    """One term of the composed reward: a registered reward plugin, its weight, its options."""
+
+    name: str
+    weight: float = 1.0
+    options: dict[str, Any] = {}
+
+
 class EvalConfig(_Strict):
     split: Literal["val", "train"] = "val"
     max_new_tokens: int = Field(1024, ge=8)
@@ -172,12 +222,19 @@ class RunConfig(_Strict):
     data: DataConfig = DataConfig()
     sft: SFTConfig = SFTConfig()
     tpo: TPOConfig = TPOConfig()
+    grpo: GRPOConfig = GRPOConfig()
+    # The reward TPO ranks its samples by and GRPO maximises: a weighted sum of reward plugins, e.g.
+    # [{name: l2, weight: 1.0}, {name: collision, weight: 0.5}, {name: format, weight: 0.1}]. [] = tpo.reward
+    # alone (the paper's: rank by d, the L2 at 1/2/3 s).
+    rewards: list[RewardTerm] = []
     eval: EvalConfig = EvalConfig()
 
     @model_validator(mode="after")
     def _source(self):
         if self.preset is not None and self.model is not None:
             raise ValueError("give either preset or model, not both")
+        if self.rewards and self.tpo.reward != "l2":
+            raise ValueError("give either rewards or tpo.reward, not both")
         return self
 
     def to_dict(self) -> dict:
@@ -219,6 +276,13 @@ PROFILES: dict[str, dict] = {
             "unparsed": "skip", "min_gap_m": 0.2, "rpo_alpha": 1.0, "rejected": "greedy", "save_steps": 50,
             "logging_steps": 5,
         },
+        # GRPO (opt-in: --stages build,sft,grpo,eval): as TPO's sampling (tau 0.7, caps), 4 prompts x G = 8 answers
+        # per step, the lr of TPO (docs/benchmarks.md "GRPO").
+        "grpo": {
+            "lr_llm": 3e-5, "lr_projector": 3e-5, "epochs": 2, "per_device_batch": 4, "global_batch": 4,
+            "group_size": 8, "temperature": 0.7, "max_new_tokens": 100, "max_prompts": 96, "save_steps": 12,
+            "logging_steps": 4,
+        },
         # 120 val samples spread over every val scene (the first 120 are the first three scenes only).
         "eval": {"max_new_tokens": 100, "batch_size": 16, "direct_prefill": False, "max_samples": 120,
                  "subset": "spread"},
@@ -238,6 +302,11 @@ PROFILES: dict[str, dict] = {
             "lr_llm": 1e-4, "lr_projector": 1e-4, "per_device_batch": 1, "global_batch": 2, "max_steps": 2,
             "k": 2, "temperature": 1.0, "max_new_tokens": 24, "sample_batch": 4, "max_prompts": 4,
             "save_steps": 1, "logging_steps": 1,
+        },
+        "grpo": {
+            "lr_llm": 1e-4, "lr_projector": 1e-4, "per_device_batch": 1, "global_batch": 2, "max_steps": 2,
+            "group_size": 2, "temperature": 1.0, "max_new_tokens": 24, "max_prompts": 4, "save_steps": 1,
+            "logging_steps": 1,
         },
         "eval": {"max_new_tokens": 24, "batch_size": 8, "max_samples": 8, "baselines": ["constant-velocity"]},
     },

@@ -31,12 +31,13 @@ from pathlib import Path
 
 from llavida_core.config import RunConfig, resolve
 from llavida_core.errors import UserError
-from llavida_core.experiments_report import COMPONENTS
+from llavida_core.experiments_report import COMPONENTS, STAGE_TITLES
 from llavida_core.io import read_json, write_json
 
 TABLE4_BACKBONES = ("llava_next", "qwen25vl", "internvl")
 ABLATIONS = {"full": None, **{f"no_{c}": c for c in COMPONENTS}}
-TRAIN_STAGES = ("sft", "pairs", "tpo")  # train_s: TPO's sampling (pairs) is part of TPO
+TRAIN_STAGES = ("sft", "pairs", "tpo", "grpo")  # train_s: TPO's sampling (pairs) is part of TPO
+OBJECTIVES = {"tpo": ("pairs", "tpo"), "grpo": ("grpo",)}  # --objectives: the stages of each RL objective
 DEFAULT_LATENCY_SAMPLES = 8
 
 
@@ -77,6 +78,20 @@ def parse_models(values: list[str] | None) -> dict[str, str]:
     return out
 
 
+def objective_stages(text: str | None, stages: str | None) -> tuple[list[str] | None, list[str] | None]:
+    """``--objectives tpo,grpo``: (objectives, the stages that run them all from one SFT model), or (None, None)."""
+    if text is None:
+        return None, None
+    if stages is not None:
+        raise UserError("give either --objectives or --stages, not both")
+    names = parse_names(text, "--objectives")
+    bad = [n for n in names if n not in OBJECTIVES]
+    if bad:
+        raise UserError(f"--objectives: unknown objective {bad[0]!r}; known: {', '.join(OBJECTIVES)}")
+    names = [n for n in OBJECTIVES if n in names]
+    return names, ["build", "sft", *[st for n in names for st in OBJECTIVES[n]], "eval"]
+
+
 def parse_ablations(text: str | None) -> list[str]:
     names = parse_names(text, "--ablations") if text else list(ABLATIONS)
     bad = [n for n in names if n not in ABLATIONS]
@@ -109,6 +124,7 @@ def _resolve(*, backbone, preset, model, seed, data, config_file, profile) -> Ru
 
 def check_config(cfg: RunConfig, registry) -> None:
     """What ``llavida train`` checks before it starts, for one run (UserError, exit 2)."""
+    from llavida_core.reward import compose
     from llavida_core.training.stages import check_finetune, check_model_source, check_reporters
 
     if cfg.preset is None and cfg.model is None:
@@ -116,7 +132,7 @@ def check_config(cfg: RunConfig, registry) -> None:
     check_model_source(cfg, registry.backbone(cfg.backbone))
     check_reporters(cfg)
     check_finetune(cfg)
-    registry.reward(cfg.tpo.reward)
+    compose(registry, cfg.rewards, cfg.tpo.reward)  # unknown names, bad options: one line
     if cfg.data.dataroot is not None and not Path(cfg.data.dataroot).is_dir():
         raise UserError(f"--dataroot not found: {cfg.data.dataroot}")
 
@@ -260,12 +276,12 @@ def run_one(run_dir: Path, cfg: RunConfig, registry, names: list[str]) -> dict[s
     return status
 
 
-def train_seconds(run_dir: Path) -> tuple[float | None, dict]:
-    """Wall seconds of sft + pairs + tpo: this command's own timings, else the stages' train summaries
-    (Trainer time only, for runs made by ``llavida train``)."""
+def train_seconds(run_dir: Path, stages=TRAIN_STAGES) -> tuple[float | None, dict]:
+    """Wall seconds of the training ``stages`` (sft + pairs + tpo + grpo): this command's own timings, else
+    the stages' train summaries (Trainer time only, for runs made by ``llavida train``)."""
     timings = read_json(run_dir / "timings.json") if (run_dir / "timings.json").is_file() else {}
     by_stage = {}
-    for stage in TRAIN_STAGES:
+    for stage in stages:
         if not (run_dir / stage / "COMPLETE").is_file():
             continue
         if stage in timings:
@@ -277,17 +293,20 @@ def train_seconds(run_dir: Path) -> tuple[float | None, dict]:
     return (round(sum(by_stage.values()), 2) if by_stage else None), by_stage
 
 
+SCORED_ORDER = ("tpo", "grpo", "sft")  # the final model of a run: TPO's (the paper's), else GRPO's, else SFT's
+
+
 def scored_stage(run_dir: Path) -> str | None:
-    """The stage whose numbers the table shows: TPO's when the eval report has them, else SFT's."""
+    """The stage whose numbers the table shows: TPO's when the eval report has them, else GRPO's, else SFT's."""
     path = run_dir / "eval" / "report.json"
     if path.is_file():
         stages = read_json(path).get("stages", {})
-        return next((s for s in ("tpo", "sft") if s in stages), None)
-    return next((s for s in ("tpo", "sft") if (run_dir / s / "COMPLETE").is_file()), None)
+        return next((s for s in SCORED_ORDER if s in stages), None)
+    return next((s for s in SCORED_ORDER if (run_dir / s / "COMPLETE").is_file()), None)
 
 
-def measure(run_dir: Path, cfg: RunConfig, registry, stage: str, samples: int) -> dict:
-    """Parameters of ``RUN/<stage>/model`` and its median greedy per-sample latency (``RUN/measure.json``).
+def measure(run_dir: Path, cfg: RunConfig, registry, stage: str, samples: int, name: str = "measure.json") -> dict:
+    """Parameters of ``RUN/<stage>/model`` and its median greedy per-sample latency (``RUN/<name>``).
 
     The eval stage batches its answers and records no timings, so this times ``samples`` val prompts one at
     a time with the eval settings (greedy, ``eval.max_new_tokens``, direct prefill as configured, no prefix
@@ -296,7 +315,7 @@ def measure(run_dir: Path, cfg: RunConfig, registry, stage: str, samples: int) -
     from llavida_core.training.pipeline import Context, config_digest
     from llavida_core.training.stages import Runtime
 
-    path = run_dir / "measure.json"
+    path = run_dir / name
     # the stage's marker time: a stage redone (deleted, retrained) is measured again
     key = {"stage": stage, "config": config_digest(cfg, "eval"), "latency_samples": samples,
            "model_time_ns": (run_dir / stage / "COMPLETE").stat().st_mtime_ns}
@@ -333,12 +352,14 @@ def _coverage(out: dict) -> dict:
     return cov
 
 
-def summarize(run_dir: Path, out_dir: Path, measured: dict | None, stage: str | None) -> dict:
-    """One row of the comparison: the evaluator's blocks of the scored stage and the run's costs."""
+def summarize(run_dir: Path, out_dir: Path, measured: dict | None, stage: str | None,
+              train_stages=TRAIN_STAGES) -> dict:
+    """One row of the comparison: the evaluator's blocks of the scored stage and the run's costs (the wall time
+    of ``train_stages``)."""
     report_path = run_dir / "eval" / "report.json"
     report = read_json(report_path) if report_path.is_file() else {}
     block = report.get("stages", {}).get(stage, {}) if stage else {}
-    train_s, by_stage = train_seconds(run_dir)
+    train_s, by_stage = train_seconds(run_dir, train_stages)
     latency = (measured or {}).get("latency")
     return {"stage": stage, "stp3": block.get("stp3"), "uniad": block.get("uniad"),
             "coverage": _coverage(block) if block else None,
@@ -356,13 +377,28 @@ def baselines_of(run_dir: Path) -> dict:
 
 
 # ---------------------------------------------------------------- the experiment
+def objective_rows(run_dir: Path, out: Path, cfg: RunConfig, registry, name: str, objectives: list[str],
+                   latency_samples: int) -> dict:
+    """``--objectives``: one row per model of the run, SFT then each objective's, all from the same SFT model;
+    each row's train_s covers SFT and that objective's stages only."""
+    rows = {}
+    for stage in ("sft", *objectives):
+        if not (run_dir / stage / "COMPLETE").is_file():
+            continue
+        measured = measure(run_dir, cfg, registry, stage, latency_samples, name=f"measure_{stage}.json")
+        train = ("sft", *OBJECTIVES.get(stage, ()))
+        rows[f"{name} / {STAGE_TITLES[stage]}"] = summarize(run_dir, out, measured, stage, train_stages=train)
+    return rows
+
+
 def run_experiment(out: Path, specs: list[RunSpec], registry, names: list[str], *,
                    latency_samples: int = DEFAULT_LATENCY_SAMPLES, shared_cfg: RunConfig | None = None,
-                   reuse_same_data: bool = False) -> dict:
+                   reuse_same_data: bool = False, objectives: list[str] | None = None) -> dict:
     """Run every spec in ``OUT/runs/<name>/`` (resumable); returns ``{name: row}`` in spec order.
 
     ``reuse_same_data`` (ablate: the specs differ in their data only): a spec whose dataset equals an earlier
-    spec's is not trained and gets that spec's row."""
+    spec's is not trained and gets that spec's row. ``objectives``: rows ``"<name> / <stage title>"`` for
+    SFT and each objective's model of one run (:func:`objective_rows`)."""
     from tqdm.auto import tqdm
 
     out = Path(out)
@@ -396,6 +432,9 @@ def run_experiment(out: Path, specs: list[RunSpec], registry, names: list[str], 
         status = run_one(run_dir, spec.config, registry, names)
         if all(v == "skipped" for v in status.values()):
             log(f"[{spec.name}] every stage complete, nothing trained")
+        if objectives:
+            rows.update(objective_rows(run_dir, out, spec.config, registry, spec.name, objectives, latency_samples))
+            continue
         stage = scored_stage(run_dir)
         if stage == "sft" and (run_dir / "tpo" / "COMPLETE").is_file():
             log(f"warning: {run_dir / 'eval'} has no TPO scores (it ran before TPO); delete it to re-evaluate")
@@ -411,14 +450,18 @@ def settings(specs: list[RunSpec], names: list[str]) -> dict:
 
 
 def compare(out, specs: list[RunSpec], registry, names: list[str], *,
-            latency_samples: int = DEFAULT_LATENCY_SAMPLES) -> dict:
-    """``llavida compare``: writes ``OUT/comparison.json``, ``comparison.md``, ``comparison.png``."""
+            latency_samples: int = DEFAULT_LATENCY_SAMPLES, objectives: list[str] | None = None) -> dict:
+    """``llavida compare``: writes ``OUT/comparison.json``, ``comparison.md``, ``comparison.png``.
+    ``objectives`` (``--objectives tpo,grpo``): SFT and each objective's model per backbone, one run each."""
     from llavida_core.experiments_report import write_outputs
 
     out = Path(out)
     shared_cfg = specs[0].config if all(_same_data(s.config, specs[0].config) for s in specs) else None
-    rows = run_experiment(out, specs, registry, names, latency_samples=latency_samples, shared_cfg=shared_cfg)
+    rows = run_experiment(out, specs, registry, names, latency_samples=latency_samples, shared_cfg=shared_cfg,
+                          objectives=objectives)
     result = {"backbones": rows, "baselines": _first_baselines(out, specs), "settings": settings(specs, names)}
+    if objectives:
+        result["settings"]["objectives"] = objectives
     write_outputs(out, "comparison", result, kind="compare")
     return result
 

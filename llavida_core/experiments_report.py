@@ -16,7 +16,7 @@ COMPONENTS = ("ego", "objects", "motion", "reasoning", "meta_action")
 COMPONENT_TITLES = {"ego": "Ego", "objects": "Obj", "motion": "Motion", "reasoning": "Reas.", "meta_action": "Meta"}
 
 METRICS = (("l2", "L2"), ("collision", "Col."))
-STAGE_TITLES = {"sft": "SFT", "tpo": "SFT+TPO", None: "—"}
+STAGE_TITLES = {"sft": "SFT", "tpo": "SFT+TPO", "grpo": "SFT+GRPO", None: "—"}
 
 
 def _num(v, nd: int = 2) -> str:
@@ -72,11 +72,18 @@ def _intro(result: dict, what: str) -> list[str]:
                 if r.get("latency")), None)
     lat_text = (f"{lat['samples']} `{s['eval_split']}` samples, batch 1, mode `{lat['mode']}`, no prefix KV cache, "
                 f"on `{lat['device']}`") if lat else "not measured"
+    if s.get("objectives"):
+        models = ("of every model of each run: SFT and, from that same SFT model, "
+                  + " and ".join(STAGE_TITLES[o] for o in s["objectives"]) + " (column *stage*)")
+        train = "sft plus that objective's stages (pairs + tpo, or grpo)"
+    else:
+        models = ("of each run's final model: **SFT+TPO** where the TPO stage ran, else **SFT+GRPO** where GRPO "
+                  "ran, else **SFT** (column *stage*)")
+        train = "the sft + pairs + tpo (+ grpo) stages"
     return [(f"Rows: {what}; same recipe (profile `{s['profile']}`, {source}, seed {s['seed']}, stages "
-            f"`{','.join(s['stages'])}`). Scores on the `{s['eval_split']}` split of each run's final model: "
-            "**SFT+TPO** where the TPO stage ran, else **SFT** (column *stage*). L2 in metres, collision rate in %, "
-            "both protocols (docs/metrics.md). *scored*: samples whose answer parsed / samples evaluated. "
-            "*train (s)*: wall time of the sft + pairs + tpo stages. *latency (ms)*: median greedy generation "
+            f"`{','.join(s['stages'])}`). Scores on the `{s['eval_split']}` split {models}. L2 in metres, "
+            "collision rate in %, both protocols (docs/metrics.md). *scored*: samples whose answer parsed / samples "
+            f"evaluated. *train (s)*: wall time of {train}. *latency (ms)*: median greedy generation "
             f"time per sample ({lat_text}). Baselines (italic) depend on the data only."), ""]
 
 

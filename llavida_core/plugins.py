@@ -2,6 +2,8 @@
 
 Built-in plugins are ordinary entry points in the ``llavida`` group. Operator switches:
 ``LLAVIDA_LOAD_PLUGINS`` (comma-separated allowlist of entry-point names; empty = none),
+``LLAVIDA_PLUGIN_MODULES`` (comma-separated importable modules registered as plugins, each under its module
+name: a local plugin without packaging it),
 ``disabled`` (the CLI's ``--disable-plugin NAME``) and ``trace`` (``--trace-plugins`` or
 ``LLAVIDA_TRACE_PLUGINS=1``: every hook call is written to stderr).
 """
@@ -21,6 +23,7 @@ from llavida_core.errors import PluginError, unknown_name
 
 ENTRY_POINT_GROUP = "llavida"
 ALLOWLIST_ENV = "LLAVIDA_LOAD_PLUGINS"
+MODULES_ENV = "LLAVIDA_PLUGIN_MODULES"
 TRACE_ENV = "LLAVIDA_TRACE_PLUGINS"
 
 
@@ -136,10 +139,26 @@ def make_plugin_manager(
         else:
             for name in sorted(allow):
                 pm.load_setuptools_entrypoints(ENTRY_POINT_GROUP, name=name)
-    for plugin, name in extra_plugins:
+    for plugin, name in [*extra_plugins, *_env_modules()]:
         if not pm.is_blocked(name):
             pm.register(plugin, name=name)
     return pm
+
+
+def _env_modules() -> list[tuple[object, str]]:
+    """The modules named in ``LLAVIDA_PLUGIN_MODULES``, imported (a failing import: one line)."""
+    import importlib
+
+    out = []
+    for name in (n.strip() for n in os.environ.get(MODULES_ENV, "").split(",")):
+        if not name:
+            continue
+        try:
+            out.append((importlib.import_module(name), name))
+        except Exception as err:  # any import failure of an operator's module is one line, not a traceback
+            raise PluginError(f"{MODULES_ENV}: cannot import plugin module {name!r} ({type(err).__name__}: "
+                              f"{str(err).splitlines()[0] if str(err) else ''})") from None
+    return out
 
 
 def load_registry(**kwargs) -> Registry:

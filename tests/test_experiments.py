@@ -67,6 +67,26 @@ def ablated(tmp_path_factory):
 
 # ---------------------------------------------------------------- compare
 @pytest.mark.slow
+def test_compare_objectives_puts_sft_tpo_and_grpo_of_one_sft_model_side_by_side(tmp_path, capsys):
+    out = tmp_path / "exp"
+    code, err = _cli(["compare", "--backbones", "qwen25vl", "--objectives", "grpo,tpo", "--preset", "test",
+                      "--output", str(out), "--latency-samples", "1"], capsys)
+    assert code == 0, err
+    result = json.loads((out / "comparison.json").read_text())
+    rows = result["backbones"]
+    assert list(rows) == ["qwen25vl / SFT", "qwen25vl / SFT+TPO", "qwen25vl / SFT+GRPO"]
+    assert [r["stage"] for r in rows.values()] == ["sft", "tpo", "grpo"]
+    assert {r["run"] for r in rows.values()} == {"runs/qwen25vl"}  # one run: one SFT model for all three
+    assert [sorted(r["train_s_by_stage"]) for r in rows.values()] == [["sft"], ["pairs", "sft", "tpo"],
+                                                                       ["grpo", "sft"]]
+    assert result["settings"]["objectives"] == ["tpo", "grpo"]
+    assert sorted(p.name for p in (out / "runs" / "qwen25vl").glob("measure_*.json")) == [
+        "measure_grpo.json", "measure_sft.json", "measure_tpo.json"]
+    _, body = _table((out / "comparison.md").read_text(), "Backbone")
+    assert body["qwen25vl / SFT+GRPO"][1] == "SFT+GRPO"
+
+
+@pytest.mark.slow
 def test_compare_writes_one_run_per_backbone_sharing_the_dataset(compared):
     from llavida_core.plugins import load_registry
 
@@ -276,6 +296,10 @@ def test_label_side_ablations_of_direct_only_data_are_flagged():
     (["compare", "--backbones", "qwen25vl"], "--preset"),
     (["compare", "--backbones", "qwen25vl", "--preset", "test", "--stages", "sft,x"], "'x'"),
     (["compare", "--backbones", "qwen25vl", "--preset", "test", "--dataroot", "/no/root"], "--dataroot not found"),
+    (["compare", "--backbones", "qwen25vl", "--preset", "test", "--objectives", "tpo,ppo"],
+     "unknown objective 'ppo'; known: tpo, grpo"),
+    (["compare", "--backbones", "qwen25vl", "--preset", "test", "--objectives", "grpo", "--stages", "sft"],
+     "not both"),
     (["ablate", "--backbone", "qwen25vl", "--preset", "test", "--ablations", "full,no_wheels"],
      "unknown ablation 'no_wheels'; known: full, no_ego"),
     (["ablate", "--preset", "test"], "--backbone is required"),

@@ -19,7 +19,9 @@ def register(app: typer.Typer) -> None:
                                    "(tiny selects the demo recipe profile)."),
         models: list[str] = typer.Option(None, "--models", help="Real checkpoints, NAME=PATH (comma-separated "  # noqa: B008
                                          "or repeated); the paper's recipe values."),
-        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,eval."),
+        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,grpo,eval."),
+        objectives: str = typer.Option(None, "--objectives", help="Comma-separated RL objectives, tpo and/or "
+                                       "grpo: one row per backbone and objective, all from the same SFT model."),
         config: Path = typer.Option(None, "--config", help="A run config YAML merged over the profile, "  # noqa: B008
                                     "for every run."),
         dataroot: str = typer.Option(None, "--dataroot", help="nuScenes root; without it the built-in "
@@ -33,15 +35,16 @@ def register(app: typer.Typer) -> None:
         """Run the same data and recipe on each backbone; write a Table 4 style comparison."""
         from llavida_core.cli import get_registry
         from llavida_core.experiments import compare as run_compare
-        from llavida_core.experiments import compare_specs, data_override, parse_models
+        from llavida_core.experiments import compare_specs, data_override, objective_stages, parse_models
         from llavida_core.training.pipeline import parse_stages
 
-        names = parse_stages(stages)
+        chosen, names = objective_stages(objectives, stages)
+        names = names or parse_stages(stages)
         registry = get_registry(ctx)
         specs = compare_specs(registry, backbones=backbones, preset=preset, models=parse_models(models),
                               seed=seed, data=data_override(dataroot, version), config_file=config,
                               profile=profile)
-        run_compare(output, specs, registry, names, latency_samples=latency_samples)
+        run_compare(output, specs, registry, names, latency_samples=latency_samples, objectives=chosen)
         print(f"comparison: {output / 'comparison.md'}")
 
     @app.command("ablate")
@@ -54,7 +57,7 @@ def register(app: typer.Typer) -> None:
         model: str = typer.Option(None, "--model", help="A real checkpoint (directory or hub id)."),
         ablations: str = typer.Option(None, "--ablations", help="Comma-separated subset of full,no_ego,"
                                       "no_objects,no_motion,no_reasoning,no_meta_action (default: all)."),
-        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,eval."),
+        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,grpo,eval."),
         config: Path = typer.Option(None, "--config", help="A run config YAML merged over the profile, "  # noqa: B008
                                     "for every run."),
         dataroot: str = typer.Option(None, "--dataroot", help="nuScenes root; without it the built-in "

@@ -1,4 +1,4 @@
-"""``llavida train``: build -> SFT -> pairs -> TPO -> eval in one resumable run directory."""
+"""``llavida train``: build -> SFT -> pairs -> TPO (or GRPO) -> eval in one resumable run directory."""
 
 from __future__ import annotations
 
@@ -29,7 +29,8 @@ def register(app: typer.Typer) -> None:
         config: Path = typer.Option(None, "--config", help="A run config YAML merged over the profile."),  # noqa: B008
         output: Path = typer.Option(None, "--output",  # noqa: B008
                                     help="Run directory (default runs/<backbone>-<source>)."),
-        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,eval."),
+        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,grpo,eval "
+                                  "(default build,sft,pairs,tpo,eval; online RL: build,sft,grpo,eval)."),
         seed: int = typer.Option(None, "--seed", help="Seed of data synthesis, model init, sampling."),
         profile: str = typer.Option(None, "--profile", help="Recipe profile: paper | demo | test "
                                     "(default: by --preset)."),
@@ -37,12 +38,13 @@ def register(app: typer.Typer) -> None:
                                             "prompts, e.g. bevformer (training stays on gt)."),
         detections: Path = typer.Option(None, "--detections",  # noqa: B008
                                         help="Detection-submission JSON for --eval-perception bevformer."),
-        report_to: str = typer.Option(None, "--report-to", help="Loggers of SFT and TPO, comma-separated: "
-                                      "tensorboard, wandb, mlflow, ... or none (sets sft/tpo.report_to)."),
+        report_to: str = typer.Option(None, "--report-to", help="Loggers of SFT, TPO and GRPO, comma-"
+                                      "separated: tensorboard, wandb, mlflow, ... or none (sets <stage>.report_to)."),
     ):
-        """Run the LLaViDA recipe: dataset, SFT, TPO pairs, TPO, evaluation with baselines."""
+        """Run the LLaViDA recipe: dataset, SFT, TPO pairs, TPO (or GRPO), evaluation with baselines."""
         from llavida_core.cli import get_registry
         from llavida_core.config import resolve
+        from llavida_core.reward import compose
         from llavida_core.training.pipeline import parse_stages
         from llavida_core.training.stages import (
             check_finetune,
@@ -75,6 +77,7 @@ def register(app: typer.Typer) -> None:
             loggers = [] if report_to.strip() == "none" else [n.strip() for n in report_to.split(",") if n.strip()]
             overrides["sft"] = {"report_to": loggers}
             overrides["tpo"] = {"report_to": loggers}
+            overrides["grpo"] = {"report_to": loggers}
         cfg = resolve(file=config, overrides=overrides, profile=profile)
         check_reporters(cfg)
         check_finetune(cfg)
@@ -84,7 +87,7 @@ def register(app: typer.Typer) -> None:
             raise UserError("give --preset test|tiny or --model PATH")
         registry = get_registry(ctx)
         check_model_source(cfg, registry.backbone(cfg.backbone))  # unknown backbone: one line, exit 2
-        registry.reward(cfg.tpo.reward)
+        compose(registry, cfg.rewards, cfg.tpo.reward)  # unknown names, bad options: one line
         registry.perception(cfg.eval.perception.partition(":")[0])
         if cfg.data.dataroot is not None and not Path(cfg.data.dataroot).is_dir():
             raise UserError(f"--dataroot not found: {cfg.data.dataroot}")

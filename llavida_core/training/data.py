@@ -36,6 +36,12 @@ class Sample:
     def complete_gt(self) -> bool:
         return bool(np.all(self.gt_mask > 0))
 
+    def target(self, occupancy: dict | None = None):
+        """What a reward scores an answer of this sample against (:class:`llavida_core.reward.Target`)."""
+        from llavida_core.reward import Target
+
+        return Target(self.gt_traj, self.gt_mask, self.record, dict(occupancy or {}))
+
 
 def message_text(message: dict) -> str:
     content = message.get("content")

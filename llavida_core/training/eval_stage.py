@@ -1,4 +1,4 @@
-"""The eval stage: greedy val answers of the SFT and TPO models, the evaluator (allow-missing, so unparsed
+"""The eval stage: greedy val answers of the SFT, TPO and GRPO models (those whose stage ran), the evaluator (allow-missing, so unparsed
 answers are counted, not fatal), the baselines, and ``RUN/eval/report.json`` + the markdown/PNG report."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ from llavida_core.answer import parse_answer
 from llavida_core.io import read_json, write_json, write_jsonl, write_text
 from llavida_core.training import verdict
 
-MODEL_STAGES = ("sft", "tpo")
-TITLES = {"sft": "SFT", "tpo": "SFT+TPO"}
+MODEL_STAGES = ("sft", "tpo", "grpo")
+TITLES = {"sft": "SFT", "tpo": "SFT+TPO", "grpo": "SFT+GRPO"}
 
 
 def subset_gt(gt, tokens: list[str]):
@@ -85,6 +85,10 @@ def run_eval(ctx) -> None:
     if pairs_summary.is_file():
         s = read_json(pairs_summary)
         report["pairs"] = {k: s[k] for k in ("count", "dropped", "mean_gap_m", "rejected_unparsed")}
+    grpo_summary = ctx.final("grpo") / "train_summary.json"
+    if grpo_summary.is_file():
+        s = read_json(grpo_summary)
+        report["grpo"] = {k: s.get(k) for k in ("steps", "group_size", "rewards", "reward_first", "reward_last")}
     report["perception"] = dataset.options.get("perception", "gt")
     if ctx.complete("sft"):
         report["sft_checkpoint"] = sft_checkpoint_note(ctx.run_dir)
@@ -135,6 +139,10 @@ def summary_markdown(report: dict, ctx, n: int) -> str:
         p = report["pairs"]
         lines += ["", (f"TPO pairs: {p['count']} (dropped {p['dropped']}; rejected unparsed "
                        f"{p['rejected_unparsed']}; mean gap {_fmt(p['mean_gap_m'])} m).")]
+    if "grpo" in report:
+        g = report["grpo"]
+        lines += ["", (f"GRPO: {g['steps']} steps, G = {g['group_size']}, reward {' + '.join(g['rewards'])}: mean "
+                       f"{_fmt(g['reward_first'])} at the first log, {_fmt(g['reward_last'])} at the last.")]
     if "sft_checkpoint" in report:
         lines += ["", f"TPO reference (best SFT checkpoint): {report['sft_checkpoint']}."]
     return "\n".join(lines) + "\n"

@@ -96,3 +96,46 @@ def dpo_loss(policy_chosen, policy_rejected, ref_chosen, ref_rejected, beta: flo
 
     margin = (policy_chosen - policy_rejected) - (ref_chosen - ref_rejected)
     return -F.logsigmoid(beta * margin)
+
+
+# ---------------------------------------------------------------- GRPO (online RL, not in the paper)
+def token_logps(logits, labels):
+    """Per-position log p of ``labels[:, 1:]`` (0 where the label is ignored) and the answer-token mask."""
+    return -token_nll(logits, labels), labels[:, 1:].ne(IGNORE_INDEX).float()
+
+
+def group_advantages(rewards: list[float], scale: str = "std"):
+    """GRPO's advantages of one group: r - mean, divided by the group's std (``"std"``) or not (``"none"``);
+    all zero when every answer has the same reward (nothing to prefer)."""
+    import numpy as np
+
+    r = np.asarray(rewards, dtype=np.float64)
+    centred = r - r.mean()
+    if scale == "std":
+        std = r.std()
+        return (centred / std if std > 1e-8 else np.zeros_like(r)).tolist()
+    return centred.tolist()
+
+
+def grpo_loss(logps, old_logps, ref_logps, mask, advantages, *, beta: float, clip_eps: float):
+    """The clipped policy-gradient loss with a KL penalty, per answer token, averaged over each answer's
+    tokens and then over answers (GRPO's form). All inputs (N, T) except ``advantages`` (N,).
+
+    Returns ``(loss, stats)``: stats = mean KL per token and the share of tokens whose ratio was clipped."""
+    import torch
+
+    ratio = torch.exp(logps - old_logps)
+    adv = advantages[:, None].to(logps.dtype)
+    clipped = ratio.clamp(1 - clip_eps, 1 + clip_eps)
+    per_token = -torch.min(ratio * adv, clipped * adv)
+    kl = torch.zeros_like(logps)
+    if beta:
+        delta = ref_logps - logps
+        kl = torch.exp(delta) - delta - 1  # k3: an unbiased, non-negative estimate of KL(π || π_ref)
+        per_token = per_token + beta * kl
+    tokens = mask.sum(-1).clamp_min(1)
+    loss = ((per_token * mask).sum(-1) / tokens).mean()
+    n = mask.sum().clamp_min(1)
+    stats = {"kl": float((kl.detach() * mask).sum() / n),
+             "clip_ratio": float((((ratio.detach() - clipped.detach()).abs() > 0).float() * mask).sum() / n)}
+    return loss, stats

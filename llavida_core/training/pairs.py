@@ -1,4 +1,5 @@
-"""TPO preference pairs (§3.4): rank K sampled answers by the reward's distance, y+ = argmin, y- = argmax.
+"""TPO preference pairs (§3.4): rank K sampled answers by the reward (distance = minus it), y+ = the best,
+y- = the worst.
 
 An unparseable answer ranks worst (its distance is None, written as null). A prompt is dropped when no
 sample parses or when d(y+) = d(y-) (nothing to prefer). Each kept pair is checked that its chosen
@@ -80,10 +81,15 @@ def choose(distances: list[float | None], *, unparsed: str = "worst", min_gap: f
     return Choice(best, worst, None)
 
 
-def score_samples(reward, texts: list[str], gt_traj, gt_mask, record: dict) -> list[float | None]:
+def score_samples(reward, texts: list[str], target) -> list[float | None]:
+    """Each text's distance (minus the composed reward: with ``l2`` alone the paper's d); None: unscorable."""
+    from llavida_core.reward import ComposedReward
+
+    if not isinstance(reward, ComposedReward):
+        reward = ComposedReward([(reward, 1.0)])
     out = []
     for t in texts:
-        d = reward.distance(parse_answer(t), gt_traj, gt_mask, record)
+        d = reward.distance(parse_answer(t), target)
         out.append(None if d is None or not np.isfinite(d) else float(d))
     return out
 

@@ -1,4 +1,4 @@
-"""The stage runner of ``llavida train``: build -> sft -> pairs -> tpo -> eval, resumable.
+"""The stage runner of ``llavida train``: build -> sft -> pairs -> tpo (or grpo) -> eval, resumable.
 
 Each stage works in ``RUN/.partial/<dir>/`` (kept across a crash, so SFT resumes from its Trainer
 checkpoints there) and, on success, writes a ``COMPLETE`` marker into it and renames it to
@@ -21,22 +21,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from llavida_core.config import STAGES, RunConfig, dump_yaml, read_run_config
+from llavida_core.config import DEFAULT_STAGES, STAGES, RunConfig, dump_yaml, read_run_config
 from llavida_core.errors import UserError
 from llavida_core.io import write_json, write_text
 
-STAGE_DIRS = {"build": "dataset", "sft": "sft", "pairs": "pairs", "tpo": "tpo", "eval": "eval"}
+STAGE_DIRS = {"build": "dataset", "sft": "sft", "pairs": "pairs", "tpo": "tpo", "grpo": "grpo", "eval": "eval"}
 # Config sections each stage's output depends on (recorded in its marker).
 STAGE_INPUTS = {
     "build": ("data", "seed", "eval.perception", "eval.perception_options", "eval.split"),
     "sft": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft"),
     "pairs": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft", "tpo"),
     "tpo": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft", "tpo"),
+    "grpo": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft", "grpo", "rewards"),
     "eval": ("data", "seed", "backbone", "preset", "model", "backbone_options", "sft", "tpo", "eval"),
 }
+# Inputs added after runs were made: in the digest only when set (not at their defaults), so the markers of
+# existing runs stay valid.
+LATER_INPUTS = {"pairs": ("rewards",), "tpo": ("rewards",), "eval": ("grpo", "rewards")}
 MARKER = "COMPLETE"
 # Keys that change how a run is watched, not what it computes: a rerun may change them.
-WATCH_ONLY = (("sft", "report_to"), ("tpo", "report_to"))
+WATCH_ONLY = (("sft", "report_to"), ("tpo", "report_to"), ("grpo", "report_to"))
 
 
 def semantic(data: dict) -> dict:
@@ -80,7 +84,7 @@ def gather_merge(part: list) -> list:
 
 def parse_stages(text: str | None) -> list[str]:
     if not text:
-        return list(STAGES)
+        return list(DEFAULT_STAGES)
     names = [s.strip() for s in text.split(",") if s.strip()]
     bad = [s for s in names if s not in STAGES]
     if bad:
@@ -100,11 +104,12 @@ def _without_defaults(data, defaults):
 def config_digest(config: RunConfig, stage: str) -> str:
     data = _without_defaults(semantic(config.to_dict()), RunConfig().to_dict())
     part = {}
-    for key in STAGE_INPUTS[stage]:  # "a.b" picks one field of a section
+    for key in (*STAGE_INPUTS[stage], *LATER_INPUTS.get(stage, ())):  # "a.b" picks one field of a section
         value = data
         for name in key.split("."):
             value = value.get(name) if isinstance(value, dict) else None
-        part[key] = value
+        if value is not None or key not in LATER_INPUTS.get(stage, ()):
+            part[key] = value
     return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -139,7 +144,7 @@ StageFn = Callable[[Context], None]
 
 class Pipeline:
     def __init__(self, run_dir, config: RunConfig, stages: dict[str, StageFn], *,
-                 distributed: tuple[str, ...] = ("sft", "pairs", "tpo")):
+                 distributed: tuple[str, ...] = ("sft", "pairs", "tpo", "grpo")):
         self.ctx = Context(Path(run_dir), config)
         self.stages = stages
         self.distributed = distributed

@@ -78,14 +78,14 @@ def val_score(reward, samples, answers) -> dict:
         if not s.complete_gt:
             continue
         p = parse_answer(text)
-        d = reward.distance(p, s.gt_traj, s.gt_mask, s.record) if p.ok else None
+        d = reward.distance(p, s.target()) if p.ok else None
         if d is not None:
             n_parsed += 1
             parsed_ds.append(d)
         else:
             from llavida_core.answer import ParsedAnswer
 
-            d = reward.distance(ParsedAnswer(STANDSTILL, None, None), s.gt_traj, s.gt_mask, s.record)
+            d = reward.distance(ParsedAnswer(STANDSTILL, None, None), s.target())
         ds.append(d)
     n = len(ds)
     return {"val_l2": float(np.mean(ds)) if n else None,
@@ -152,7 +152,8 @@ def run_sft(ctx) -> None:
     val = rt.samples("val", limit=cfg.sft.select_max_samples, subset=cfg.sft.select_subset) \
         if cfg.sft.select == "val_l2" else []
     selection = select_checkpoint(ctx, backbone, cands, val_samples=val, lora=cfg.sft.finetune != "full",
-                                  base_dir=base_dir, reward=rt.reward(), options=rt.backbone_options)
+                                  base_dir=base_dir, reward=rt.selection_reward(),
+                                  options=rt.backbone_options)
     chosen = trainer_dir / selection["selected"]
     best = checkpoints.load_checkpoint(backbone, chosen, base_dir=base_dir, lora=cfg.sft.finetune != "full",
                                        options=rt.backbone_options)

@@ -1,4 +1,4 @@
-"""The five stages of ``llavida train`` wired onto the :class:`~llavida_core.training.pipeline.Pipeline`,
+"""The stages of ``llavida train`` wired onto the :class:`~llavida_core.training.pipeline.Pipeline`,
 and the :class:`Runtime` they share (registry, backbone, dataset, loaded models)."""
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def check_reporters(cfg: RunConfig) -> None:
     """Every ``report_to`` logger's package is installed (one line before any stage runs, not at SFT)."""
     import importlib.util
 
-    for name in dict.fromkeys([*cfg.sft.report_to, *cfg.tpo.report_to]):
+    for name in dict.fromkeys([*cfg.sft.report_to, *cfg.tpo.report_to, *cfg.grpo.report_to]):
         packages = REPORTER_PACKAGES.get(name, ())
         if packages and not any(importlib.util.find_spec(p) for p in packages):
             hint = " (pip install 'llavida[loggers]')" if name in ("tensorboard", "wandb", "mlflow") else ""
@@ -147,7 +147,30 @@ class Runtime:
         return self.backbone.load(str(model_dir), self.backbone_options)
 
     def reward(self):
-        return self.registry.reward(self.config.tpo.reward)
+        """The run's composed reward (``rewards``, or ``tpo.reward`` alone): TPO's ranking, GRPO's objective."""
+        from llavida_core.reward import compose
+
+        return compose(self.registry, self.config.rewards, self.config.tpo.reward)
+
+    def selection_reward(self):
+        """SFT checkpoint selection's distance: ``tpo.reward`` alone (the paper's val L2 by default)."""
+        from llavida_core.reward import compose
+
+        return compose(self.registry, [], self.config.tpo.reward)
+
+    def targets(self, split: str, samples: list, reward) -> list:
+        """Each sample's reward :class:`~llavida_core.reward.Target`, with its GT occupancy when ``reward``
+        needs it (read from the dataset's ``gt/<split>.npz``)."""
+        if not reward.needs_occupancy:
+            return [s.target() for s in samples]
+        from llavida_core.evaluation.groundtruth import load_gt
+
+        gt = load_gt(self.dataset().path, split=split)
+        index = gt.index()
+        missing = next((s.token for s in samples if s.token not in index), None)
+        if missing is not None:
+            raise UserError(f"{self.dataset().path}/gt/{split}.npz: no GT for sample {missing}")
+        return [s.target({p: m[index[s.token]] for p, m in gt.occ.items()}) for s in samples]
 
     def callbacks(self, stage: str) -> list:
         return list(self._callbacks.get(stage, ()))
@@ -199,11 +222,12 @@ def run_build(ctx: Context) -> None:
 
 def make_pipeline(run_dir, config: RunConfig, registry, *, callbacks: dict | None = None) -> Pipeline:
     from llavida_core.training.eval_stage import run_eval
+    from llavida_core.training.grpo import run_grpo
     from llavida_core.training.sft import run_sft
     from llavida_core.training.tpo import run_pairs, run_tpo
 
     pipeline = Pipeline(run_dir, config, {"build": run_build, "sft": run_sft, "pairs": run_pairs, "tpo": run_tpo,
-                                          "eval": run_eval})
+                                          "grpo": run_grpo, "eval": run_eval})
     pipeline.ctx.state["runtime"] = Runtime(pipeline.ctx, registry, callbacks=callbacks)
     return pipeline
 

@@ -75,11 +75,11 @@ def run_pairs(ctx) -> None:
         return
     reward = rt.reward()
     rows, drops, all_samples = [], {}, []
-    for s, ts, g in zip(prompts, texts, greedy):
-        ds = score_samples(reward, ts, s.gt_traj, s.gt_mask, s.record)
+    for s, ts, g, target in zip(prompts, texts, greedy, rt.targets("train", prompts, reward)):
+        ds = score_samples(reward, ts, target)
         entry = {"sample_token": s.token, "texts": ts, "d": ds}
         if g is not None:
-            g = (g, score_samples(reward, [g], s.gt_traj, s.gt_mask, s.record)[0])
+            g = (g, score_samples(reward, [g], target)[0])
             entry["greedy"], entry["greedy_d"] = g
         all_samples.append(entry)
         row, why = build_pair(s, ts, ds, seed=cfg.seed, unparsed=cfg.tpo.unparsed,
@@ -101,7 +101,7 @@ def run_pairs(ctx) -> None:
     parsed = sum(d is not None for r in all_samples for d in r["d"])
     write_json(ctx.work / "summary.json", {
         **summarize(rows, drops, len(prompts)), "k": cfg.tpo.k, "temperature": cfg.tpo.temperature,
-        "reward": cfg.tpo.reward, "unparsed": cfg.tpo.unparsed, "min_gap_m": cfg.tpo.min_gap_m,
+        "reward": cfg.tpo.reward if not cfg.rewards else [t.model_dump() for t in cfg.rewards], "unparsed": cfg.tpo.unparsed, "min_gap_m": cfg.tpo.min_gap_m,
         "rejected": cfg.tpo.rejected, "samples": n_texts,
         "sample_parse_rate": parsed / n_texts if n_texts else None, "sampling_seconds": round(seconds, 2),
         "reference": "sft/model"})

@@ -6,6 +6,8 @@ Two ``Trainer`` subclasses, overriding only public, documented extension points
 - :class:`WeightedSFTTrainer`: the span-weighted loss of §3.3, normalised by Σw of the global batch
   (all micro-batches of an optimizer step on all processes), so gradient accumulation and DDP/FSDP/ZeRO
   give the loss of one big batch.
+- :class:`OnlineGRPOTrainer`: GRPO; each micro-batch is a list of prompt indices, answered, scored and encoded
+  by the stage's ``rollout`` during the step (so sampling follows the policy being trained).
 - :class:`PairwiseDPOTrainer`: the TPO loss of §3.4 on pairs encoded by *our* backbone ``encode`` with
   reference log-probs computed beforehand from the explicitly loaded SFT checkpoint. We do not use
   ``trl.DPOTrainer``: it re-tokenises prompts with the processor's own path (our custom processors and
@@ -28,8 +30,10 @@ from transformers import Trainer, TrainerCallback, TrainingArguments
 from llavida_core.training.loss import (
     chosen_nll,
     dpo_loss,
+    grpo_loss,
     sequence_logps,
     span_nll_sums,
+    token_logps,
     token_nll,
     weighted_sum,
 )
@@ -255,6 +259,100 @@ class PairwiseDPOTrainer(_GroupedOptimizerMixin, Trainer):
         return super().log(logs, start_time)
 
 
+class RepeatChunks(torch.utils.data.Sampler):
+    """Prompt indices in a seeded order per epoch, each chunk of ``chunk`` (one optimizer step's prompts)
+    yielded ``repeats`` times in a row: GRPO's μ steps on one sampled batch see the same prompts (trl's
+    RepeatSampler idea)."""
+
+    def __init__(self, n: int, chunk: int, repeats: int, seed: int):
+        self.n, self.chunk, self.repeats, self.seed, self.epoch = n, chunk, repeats, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n * self.repeats
+
+    def __iter__(self):
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + self.epoch)
+        order = torch.randperm(self.n, generator=g).tolist()
+        for start in range(0, self.n, self.chunk):
+            for _ in range(self.repeats):
+                yield from order[start:start + self.chunk]
+
+
+class OnlineGRPOTrainer(_GroupedOptimizerMixin, Trainer):
+    """GRPO. Batches hold ``index`` (prompt indices); ``rollout(indices, step)`` returns ``{"batch": a
+    right-padded batch of every prompt's G answers (labels on the answers), "advantages": (N,), "stats":
+    {...}}``. The reference (the SFT model) gives per-token log-probs for the KL term; with ``iterations`` μ > 1
+    a rollout is kept for μ steps and its sampling-time log-probs make the ratio of the clipped objective."""
+
+    loss_is_scaled_for_ga = False  # a mean over answers; the Trainer divides by the accumulation steps
+    beta: float = 0.04
+    clip_eps: float = 0.2
+    iterations: int = 1
+    rollout = None
+    reference = None
+    _cache: ClassVar[dict] = {}  # replaced per instance by make_trainer
+    _stats: ClassVar[list] = []
+
+    def _get_train_sampler(self, train_dataset=None):
+        if self.iterations == 1:
+            return super()._get_train_sampler(train_dataset)
+        chunk = self.args.per_device_train_batch_size * self.args.gradient_accumulation_steps * self.args.world_size
+        return RepeatChunks(len(train_dataset or self.train_dataset), chunk, self.iterations, self.args.seed)
+
+    def _token_logps(self, model, batch):
+        inputs = {k: v for k, v in batch.items() if k not in ("labels", "span_ids", "loss_weights")}
+        return token_logps(model(**inputs).logits, batch["labels"])
+
+    def _rollout(self, model, indices: list[int], device) -> dict:
+        key = tuple(indices)
+        if key in self._cache:
+            data = self._cache[key]
+            data["uses"] += 1
+            if data["uses"] >= self.iterations:
+                del self._cache[key]
+            return data
+        data = self.rollout(indices, self.state.global_step)
+        data["batch"] = {k: (v.to(device) if hasattr(v, "to") else v) for k, v in data["batch"].items()}
+        with torch.no_grad():
+            if self.beta:
+                self.reference.to(device)
+                data["ref"] = self._token_logps(self.reference, data["batch"])[0]
+            if self.iterations > 1:
+                data["old"] = self._token_logps(model, data["batch"])[0]
+                data["uses"] = 1
+                self._cache[key] = data
+        return data
+
+    def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
+        device = inputs["index"].device
+        data = self._rollout(model, inputs["index"].tolist(), device)
+        logps, mask = self._token_logps(model, data["batch"])
+        old = data.get("old", logps.detach())
+        ref = data.get("ref", logps.detach())
+        loss, stats = grpo_loss(logps, old, ref, mask, data["advantages"].to(device), beta=self.beta,
+                                clip_eps=self.clip_eps)
+        if model.training:
+            check_finite(loss, "GRPO", self.state.global_step)
+            if data.get("uses", 1) == 1:  # the rollout's own numbers once, not again on its reuses
+                stats = {**stats, **data["stats"]}
+            self._stats.append(stats)
+        return loss
+
+    def log(self, logs, start_time=None):
+        """Adds the mean of the rollouts' ``reward``, ``reward_std``, ``parse_rate`` and the loss's ``kl``,
+        ``clip_ratio`` since the last log."""
+        if self._stats and "loss" in logs:
+            keys = dict.fromkeys(k for st in self._stats for k in st)
+            for k in keys:
+                vals = [st[k] for st in self._stats if k in st]
+                logs = {**logs, k: sum(vals) / len(vals)}
+            self._stats.clear()
+        return super().log(logs, start_time)
+
+
 class StopAfterSteps(TrainerCallback):
     """Stops training after ``n`` optimizer steps (tests simulate a killed run with it)."""
 
@@ -267,8 +365,11 @@ class StopAfterSteps(TrainerCallback):
 
 
 def make_trainer(kind: str, *, model, args: TrainingArguments, dataset, collator, module_keys, lr_parts: dict,
-                 processor=None, callbacks=(), beta: float = 0.1, rpo_alpha: float = 0.0) -> Trainer:
-    cls = {"sft": WeightedSFTTrainer, "dpo": PairwiseDPOTrainer}[kind]
+                 processor=None, callbacks=(), beta: float = 0.1, rpo_alpha: float = 0.0, grpo: dict | None = None
+                 ) -> Trainer:
+    """``kind``: ``sft``, ``dpo`` (TPO: ``beta``, ``rpo_alpha``) or ``grpo`` (``grpo``: beta, clip_eps,
+    iterations, rollout, reference)."""
+    cls = {"sft": WeightedSFTTrainer, "dpo": PairwiseDPOTrainer, "grpo": OnlineGRPOTrainer}[kind]
     trainer = cls(model=model, args=args, train_dataset=dataset, data_collator=collator,
                   processing_class=processor, callbacks=list(callbacks))
     trainer.module_keys = module_keys
@@ -279,6 +380,10 @@ def make_trainer(kind: str, *, model, args: TrainingArguments, dataset, collator
         trainer.beta = beta
         trainer.rpo_alpha = rpo_alpha
         trainer._pair_stats = []
+    if kind == "grpo":
+        for key, value in (grpo or {}).items():
+            setattr(trainer, key, value)
+        trainer._cache, trainer._stats = {}, []
     return trainer
 
 

@@ -1,7 +1,7 @@
-"""Built-in plugin `core`: the image tilers and the `l2` reward."""
+"""Built-in plugin `core`: the image tilers and the `l2`, `collision` and `format` rewards."""
 
 from llavida_core.hookspecs import hookimpl
-from llavida_core.reward import L2Reward
+from llavida_core.reward import CollisionReward, FormatReward, L2Reward
 from llavida_core.tiler import IDENTITY_TILER, PAPER_TILER
 
 
@@ -14,3 +14,5 @@ def register_tilers(register):
 @hookimpl
 def register_rewards(register):
     register(L2Reward())
+    register(CollisionReward())
+    register(FormatReward())

@@ -1,0 +1,140 @@
+"""The grpo stage: online RL from the selected SFT checkpoint (beside TPO; not in the paper).
+
+Every optimizer step takes ``grpo.global_batch`` training prompts (complete GT, as TPO's); for each, the
+current policy samples ``group_size`` answers (the shared-prefix sampler of TPO's pairs); the run's composed
+reward scores them (``rewards``: l2, collision, format, plugins); advantages are normalised within each
+prompt's group; the loss is the clipped policy gradient plus β·KL to the SFT model (per-token k3).
+An answer the reward cannot score (no trajectory) gets its group's lowest score minus
+``grpo.unparsed_penalty``. Writes ``RUN/grpo/model/`` and ``train_summary.json``.
+
+Sampling is seeded from (seed, optimizer step, the micro-batch's prompt indices), so a resumed run and a
+run on several processes draw the same answers as one uninterrupted process.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+
+import numpy as np
+
+from llavida_core.answer import parse_answer
+from llavida_core.io import write_json
+from llavida_core.training import checkpoints
+from llavida_core.training.data import EncodedDataset, TokenCounter, load_images
+
+
+def rollout_seed(seed: int, step: int, indices: list[int]) -> int:
+    """The sampling seed of one micro-batch: the same whichever process or resumed run draws it."""
+    key = f"{seed}:{step}:{','.join(map(str, indices))}".encode()
+    return int(hashlib.sha256(key).hexdigest()[:8], 16)
+
+
+def group_rewards(scores: list[float | None], penalty: float) -> list[float]:
+    """Scores with an unscorable answer (None) at the group's lowest score minus ``penalty``; an all-None
+    group is all zero (nothing to prefer)."""
+    known = [s for s in scores if s is not None]
+    if not known:
+        return [0.0] * len(scores)
+    floor = min(known) - penalty
+    return [floor if s is None else float(s) for s in scores]
+
+
+class Rollout:
+    """``rollout(indices, step)`` of :class:`~llavida_core.training.trl_seam.OnlineGRPOTrainer`: sample,
+    score, encode."""
+
+    def __init__(self, policy, prompts, encoded, targets, reward, cfg, seed: int, counter: TokenCounter):
+        self.policy, self.prompts, self.encoded, self.targets = policy, prompts, encoded, targets
+        self.reward, self.cfg, self.seed, self.counter = reward, cfg, seed, counter
+        self.answers = 0
+
+    def __call__(self, indices: list[int], step: int) -> dict:
+        import torch
+
+        from llavida_core.inference.sampling import sample_answers
+        from llavida_core.training.loss import group_advantages
+
+        cfg = self.cfg
+        texts = sample_answers(self.policy, [self.encoded[i] for i in indices], cfg.group_size, cfg.temperature,
+                               cfg.max_new_tokens, rollout_seed(self.seed, step, indices),
+                               batch_size=len(indices), top_p=cfg.top_p, desc="GRPO rollout")
+        items, advantages, rewards, parsed, spread = [], [], [], 0, []
+        for i, group in zip(indices, texts):
+            answers = [parse_answer(t) for t in group]
+            scores = [self.reward.score(a, self.targets[i]) for a in answers]
+            r = group_rewards(scores, cfg.unparsed_penalty)
+            advantages += group_advantages(r, cfg.scale_rewards)
+            rewards += r
+            spread.append(float(np.std(r)))
+            parsed += sum(a.trajectory is not None for a in answers)
+            images = load_images(self.prompts[i].image_paths)
+            items += [self.policy.encode(self.prompts[i].messages, images, answer=t) for t in group]
+        batch = self.policy.collate(items, padding_side="right")
+        self.counter.add(batch)
+        self.answers += len(items)
+        return {"batch": batch, "advantages": torch.tensor(advantages, dtype=torch.float32),
+                "stats": {"reward": float(np.mean(rewards)), "reward_std": float(np.mean(spread)),
+                          "parse_rate": parsed / len(items)}}
+
+
+class _IndexCollator:
+    def __call__(self, items: list[int]) -> dict:
+        import torch
+
+        return {"index": torch.tensor(items, dtype=torch.long)}
+
+
+def run_grpo(ctx) -> None:
+    from llavida_core.training import trl_seam
+    from llavida_core.training.pipeline import is_main
+    from llavida_core.training.sampling import encode_prompts
+    from llavida_core.training.sft import prepare_model
+    from llavida_core.training.tpo import pick_prompts
+
+    cfg, rt = ctx.config, ctx.state["runtime"]
+    g = cfg.grpo
+    work: Path = ctx.work
+    prompts = pick_prompts(rt.samples("train"), g.max_prompts, cfg.seed)
+    if not prompts:
+        from llavida_core.errors import UserError
+
+        raise UserError(f"{rt.dataset().path}: no train sample has a complete GT trajectory to reward")
+    policy = rt.load_stage_model("sft")
+    reference = None
+    if g.beta:
+        reference = rt.backbone.load(str(ctx.final("sft") / "model"), rt.backbone_options).model
+        reference.eval().requires_grad_(False)
+    model_info = prepare_model(policy, rt.backbone.module_keys, g)
+    reward = rt.reward()
+    encoded, _ = encode_prompts(policy, prompts)
+    counter = TokenCounter()
+    rollout = Rollout(policy, prompts, encoded, rt.targets("train", prompts, reward), reward, g, cfg.seed, counter)
+    trainer_dir = work / "trainer"
+    args = trl_seam.training_arguments(g, trainer_dir, seed=cfg.seed)
+    trainer = trl_seam.make_trainer(
+        "grpo", model=policy.model, args=args, dataset=EncodedDataset(list(range(len(prompts))), int, cache=False),
+        collator=_IndexCollator(), module_keys=rt.backbone.module_keys, processor=policy.processor,
+        callbacks=rt.callbacks("grpo"),
+        lr_parts={"lr_llm": g.lr_llm, "lr_vision": g.lr_vision, "lr_projector": g.lr_projector},
+        grpo={"beta": g.beta, "clip_eps": g.clip_eps, "iterations": g.iterations, "rollout": rollout,
+              "reference": reference})
+    t0 = time.perf_counter()
+    result, resume = trl_seam.train(trainer, trainer_dir)
+    seconds = time.perf_counter() - t0
+    if not is_main():
+        return
+    checkpoints.save_model(policy, work / "model", backbone=rt.backbone.name, data_options=rt.dataset().options,
+                           stage="grpo", extra={"reference": "sft/model"}, dtype=rt.save_dtype())
+    processes = trl_seam.world_size()
+    logged = [e for e in trainer.state.log_history if "reward" in e]
+    write_json(work / "train_summary.json", {
+        "prompts": len(prompts), "steps": trainer.state.global_step, "group_size": g.group_size, "beta": g.beta,
+        "clip_eps": g.clip_eps, "iterations": g.iterations, "temperature": g.temperature,
+        "rewards": reward.names, "answers_sampled": rollout.answers * processes,
+        "reward_first": logged[0]["reward"] if logged else None,
+        "reward_last": logged[-1]["reward"] if logged else None,
+        "resumed_from": Path(resume).name if resume else None, "seconds": round(seconds, 2),
+        "train_runtime_s": result.metrics.get("train_runtime"), "tokens": counter.tokens * processes,
+        "processes": processes, "model": model_info, "log": trainer.state.log_history})
