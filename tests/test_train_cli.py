@@ -121,11 +121,14 @@ def test_killed_sft_resumes_from_its_checkpoint_and_matches(run_dir, tmp_path, c
 
 
 def test_two_process_cpu_run_matches_one_process(run_dir, tmp_path):
-    """torchrun --nproc_per_node 2 (gloo), the whole job: SFT per-device 1 x 2 ranks == 1 process with 2
-    accumulation steps; pairs sampled over both ranks and gathered == one process's; the same report."""
+    """accelerate launch --multi_gpu --num_processes 2 on the CPU (torch.distributed processes over gloo; the
+    GPU-free spelling of docs/recipe.md "Several processes"), the whole job: SFT per-device 1 x 2 ranks == 1
+    process with 2 accumulation steps; pairs sampled over both ranks and gathered == one process's; the same
+    report. (tests/test_training_grpo.py runs GRPO under torchrun.)"""
     dest = _copy_built(run_dir, tmp_path / "run")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+    cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+           "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "29517",
            "-m", "llavida_core.cli", "train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(dest)]
     res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=400, check=False)
     assert res.returncode == 0, res.stderr[-3000:]

@@ -1,5 +1,6 @@
 """Run configs: defaults are the paper's, profiles, YAML round trip, strict keys."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -94,3 +95,33 @@ def test_accelerate_example_configs_parse(name, kind):
         assert cfg.fsdp_config["fsdp_state_dict_type"] == "FULL_STATE_DICT"
     if kind == "DEEPSPEED":
         assert cfg.deepspeed_config["zero_stage"] == 3
+
+
+def test_deepspeed_check_builds_the_json_deepspeed_validates(tmp_path, monkeypatch, capsys):
+    """bench/deepspeed_config_check.py: the JSON accelerate builds from the shipped ZeRO-3 file, every `auto`
+    filled as the Trainer would (DeepSpeed's own loader then validates it where the extra is installed,
+    docs/recipe.md); a typo in deepspeed_config (which accelerate passes through unchecked) is one line, exit 2."""
+    import importlib.util
+    import sys
+
+    sys.path.insert(0, str(CONFIGS.parent / "bench"))
+    try:
+        import deepspeed_config_check as check
+    finally:
+        sys.path.pop(0)
+    ds = check.deepspeed_dict(CONFIGS / "accelerate" / "deepspeed_zero3.yaml", per_device_batch=1, global_batch=8,
+                              max_grad_norm=0.5)
+    assert ds["zero_optimization"]["stage"] == 3 and ds["bf16"] == {"enabled": True}
+    assert ds["gradient_accumulation_steps"] == 2 and ds["gradient_clipping"] == 0.5  # 8 = 1 x 4 GPUs x 2
+    assert "auto" not in json.dumps(ds) and "train_batch_size" not in ds
+    bad = tmp_path / "ds.yaml"
+    bad.write_text((CONFIGS / "accelerate" / "deepspeed_zero3.yaml").read_text().replace("zero_stage:", "zero_stagee:"))
+    with pytest.raises(SystemExit) as exc:
+        check.deepspeed_dict(bad, per_device_batch=1, global_batch=4, max_grad_norm=1.0)
+    assert exc.value.code == 2 and "'zero_stagee'" in capsys.readouterr().err
+    real_find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if n == "deepspeed" else real_find_spec(n, *a))
+    with pytest.raises(SystemExit) as exc:
+        check.main([])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "deepspeed is not installed" in err and err.count("\n") == 1
