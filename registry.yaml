@@ -1,5 +1,8 @@
-# Manifest of the built-in plugins. tests/test_registry.py keeps it in agreement with the entry points
-# in pyproject.toml and with what each plugin registers. Defaults here are what the CLI and recipe use.
+# Manifest of the built-in plugins: which module provides what. tests/test_registry.py keeps it equal to the
+# entry points in pyproject.toml and to what each plugin registers, and each backbone's `defaults` equal to
+# what the code uses (the backbone's checkpoint id, its load options' dtype and tiler, the recipe's paper
+# learning rates in llavida_core/config.py). It is a description, read by nothing at run time: configure a run
+# with --config; choose plugins with LLAVIDA_LOAD_PLUGINS, --disable-plugin, LLAVIDA_PLUGIN_MODULES.
 plugins:
   core:
     module: llavida_plugins.builtin
@@ -17,7 +20,7 @@ plugins:
         name: llava_next
         defaults:
           checkpoint: llava-hf/llama3-llava-next-8b-hf
-          dtype: bfloat16
+          dtype: float32
           lr_llm: 5.0e-7
           lr_vision: 5.0e-8
           lr_projector: 5.0e-7
@@ -30,7 +33,7 @@ plugins:
         name: qwen25vl
         defaults:
           checkpoint: Qwen/Qwen2.5-VL-7B-Instruct
-          dtype: bfloat16
+          dtype: float32
           lr_llm: 5.0e-7
           lr_vision: 5.0e-8
           lr_projector: 5.0e-7
@@ -43,7 +46,7 @@ plugins:
         name: internvl
         defaults:
           checkpoint: OpenGVLab/InternVL3_5-8B-HF
-          dtype: bfloat16
+          dtype: float32
           lr_llm: 5.0e-7
           lr_vision: 5.0e-8
           lr_projector: 5.0e-7

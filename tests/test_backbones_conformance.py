@@ -1,8 +1,8 @@
-"""The conformance suite (tests/conformance.py) over every registered backbone, on its ``test`` preset."""
+"""The conformance suite (llavida_core/testing.py) over every registered backbone, on its ``test`` preset."""
 
-import conformance
 import pytest
 
+from llavida_core import testing as conformance
 from llavida_core.plugins import load_registry
 
 BACKBONES = load_registry().names("backbone")

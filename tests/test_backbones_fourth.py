@@ -3,11 +3,11 @@ registers through the plugin manager and passes the whole conformance suite."""
 
 import json
 
-import conformance
 import fourth_backbone
 import pytest
 from typer.testing import CliRunner
 
+from llavida_core import testing as conformance
 from llavida_core.cli import make_app
 from llavida_core.plugins import load_registry
 

@@ -35,14 +35,22 @@ def test_manifest_lists_exactly_what_plugins_register():
 
 
 def test_backbone_defaults_match_the_plugins():
+    """Every listed default is the one the code uses: the manifest describes, it does not configure."""
+    from llavida_core.config import SFTConfig
+
     reg = load_registry()
+    sft = SFTConfig()
     for spec in _manifest().values():
         for item in spec["provides"]:
             if item["kind"] != "backbone":
                 continue
             backbone = reg.backbone(item["name"])
-            assert backbone.checkpoint == item["defaults"]["checkpoint"]
-            assert item["defaults"]["tiler"] in reg.names("tiler")
+            options = backbone.parse_options({})
+            d = item["defaults"]
+            assert backbone.checkpoint == d["checkpoint"]
+            assert (options.dtype, options.tiler) == (d["dtype"], d["tiler"]) and d["tiler"] in reg.names("tiler")
+            assert (sft.lr_llm, sft.lr_vision, sft.lr_llm if sft.lr_projector is None else sft.lr_projector) == \
+                (d["lr_llm"], d["lr_vision"], d["lr_projector"])
 
 
 def test_the_three_paper_backbones_are_registered():

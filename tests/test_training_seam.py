@@ -186,7 +186,7 @@ def _vlm_grads(loaded, batch, *, checkpointing: bool, args=None) -> dict:
 @pytest.mark.parametrize("finetune", ["full", "lora"])
 def test_gradient_checkpointing_gives_the_same_gradients(tmp_path, finetune):
     """Vision tower included (full), adapters (LoRA): on/off gradients agree."""
-    import tests.conformance as conf
+    import llavida_core.testing as conf
     from llavida_core.plugins import load_registry
     from llavida_core.training.sft import prepare_model
 

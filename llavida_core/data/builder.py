@@ -197,8 +197,27 @@ def _prepare_output(output: Path, fingerprint: str, overwrite: bool) -> None:
 # ---------------------------------------------------------------- one scene
 def _scene_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions, provider, annotator: Annotator,
                    timer: _Timer) -> tuple[list[dict], dict[str, np.ndarray], SplitStats]:
+    """One scene's records (ego state, meta-actions, key objects), its GT arrays (trajectories, occupancy)
+    and the conversations, timed by phase."""
     t0 = time.perf_counter()
-    prompt_opts = options.prompt_options()
+    stats = SplitStats(keyframes=len(sd.keyframes))
+    records, kept = _extract_records(sd, reader, options, provider, stats)
+    t0 = timer.add("extraction", t0)
+    gt = _scene_gt(sd, records, kept)
+    t0 = timer.add("occupancy", t0)
+    out = _render_records(sd, reader, options, provider, annotator, records, stats)
+    if len(out) != len(records):  # rejected samples dropped: keep the GT arrays aligned with the records
+        keep_tokens = {r["sample_token"] for r in out}
+        sel = np.array([t in keep_tokens for t in gt["tokens"]], dtype=bool)
+        gt = {k: v[sel] for k, v in gt.items()}
+    stats.records = len(out)
+    timer.add("rendering", t0)
+    return out, gt, stats
+
+
+def _extract_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions, provider,
+                     stats: SplitStats) -> tuple[list[dict], list[int]]:
+    """The records of the kept keyframes (without reasoning and conversation) and their keyframe indices."""
     ctx = PerceptionContext(sd, reader, options)
     kfs = sd.keyframes
     n_kf = len(kfs)
@@ -207,7 +226,6 @@ def _scene_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions,
     yaw_kf = yaw_from_quat(np.array([k.ego_pose["rotation"] for k in kfs], dtype=np.float64))
     pos_kf = np.array([k.ego_pose["translation"][:2] for k in kfs], dtype=np.float64)
     speed_kf = np.array([sd.poses.speed(t) for t in t_kf])
-    stats = SplitStats(keyframes=n_kf)
     records, kept = [], []
     for i, kf in enumerate(kfs):
         fut, fut_mask = ego_future(l2g, i)
@@ -231,7 +249,7 @@ def _scene_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions,
         if options.check_images:
             for ch in CAMERAS:
                 reader.check_image(kf.cameras[ch]["path"])
-        rec: dict[str, Any] = {
+        records.append({
             "sample_token": kf.token, "scene_token": sd.token, "scene_name": sd.name, "split": sd.split,
             "timestamp": kf.timestamp,
             "ego": {"speed_mps": _r(speed), "acceleration_mps2": _r(acc), "yaw_rate_radps": _r(yaw_rate),
@@ -242,12 +260,13 @@ def _scene_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions,
             "key_object_radius_m": _r(selection_radius(speed, options.l0, options.kappa), 4),
             "objects": [object_record(o) for o in key],
             "cameras": {ch: kf.cameras[ch] for ch in CAMERAS},
-        }
-        records.append(rec)
+        })
         kept.append(i)
-    t0 = timer.add("extraction", t0)
+    return records, kept
 
-    # occupancy of the kept keyframes: one rasterisation per map kind for the whole scene
+
+def _scene_gt(sd: SceneData, records: list[dict], kept: list[int]) -> dict[str, np.ndarray]:
+    """GT arrays of the kept keyframes; occupancy: one rasterisation per map kind for the whole scene."""
     gt = {"tokens": np.array([r["sample_token"] for r in records]),
           "traj": np.array([r["ego_future"] for r in records], dtype=np.float32).reshape(-1, 6, 2),
           "traj_mask": np.array([r["ego_future_mask"] for r in records], dtype=np.float32).reshape(-1, 6, 2),
@@ -265,9 +284,14 @@ def _scene_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions,
         if kind == "occ_stp3":
             maps = occ.to_stp3_layout(maps)
         gt[kind] = occ.pack(maps)
-    t0 = timer.add("occupancy", t0)
+    return gt
 
-    # reasoning and the rendered conversation
+
+def _render_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions, provider, annotator: Annotator,
+                    records: list[dict], stats: SplitStats) -> list[dict]:
+    """Reasoning (validated against the meta-actions) and the rendered conversation of each record; a rejected
+    reasoning is handled by ``on_rejected``."""
+    prompt_opts = options.prompt_options()
     out = []
     for rec in records:
         inp = AnnotatorInput(
@@ -294,13 +318,7 @@ def _scene_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions,
         stats.direct += direct
         rec["conversations"] = conversation(rec, prompt_opts)
         out.append(rec)
-    if len(out) != len(records):  # rejected samples dropped: keep the GT arrays aligned with the records
-        keep_tokens = {r["sample_token"] for r in out}
-        sel = np.array([t in keep_tokens for t in gt["tokens"]], dtype=bool)
-        gt = {k: v[sel] for k, v in gt.items()}
-    stats.records = len(out)
-    timer.add("rendering", t0)
-    return out, gt, stats
+    return out
 
 
 # ---------------------------------------------------------------- the build
@@ -409,9 +427,32 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
     selected = list(SPLITS) if split == "all" else [split]
     work = [(sp, scene) for sp in selected for scene in splits[sp]]
     todo = [(sp, sc) for sp, sc in work if not all(p.is_file() for p in _paths(output, sp, sc["name"]))]
+    _JOB = _Job(reader, options, provider, annotator, output)
+    try:
+        _run_scenes(todo, workers, progress, timer)
+    finally:
+        _JOB = None
+    split_stats, annot_stats, run_requests, run_hits = _collect_stats(output, selected, work, todo)
+    skipped = len(work) - len(todo)
+
+    t1 = time.perf_counter()
+    for sp in selected:
+        files = [output / ".cache" / "scenes" / sp / f"{s['name']}.npz" for s in splits[sp]]
+        _assemble_gt(output / "gt" / f"{sp}.npz", files)
+    metadata = _metadata(reader, version, options, provider, annotator, selected, split_stats, annot_stats)
+    write_json(output / "metadata.json", metadata)
+    timer.add("writing", t1)
+    # requests and cache hits of this run only (a resumed scene cost nothing now)
+    return {"output": str(output), "splits": metadata["splits"], "scenes": len(work), "scenes_skipped": skipped,
+            "keyframes": sum(s.keyframes for s in split_stats.values()), "seconds": dict(timer.seconds),
+            "wall_s": time.perf_counter() - t_start, "workers": workers,
+            "annotator_requests": run_requests, "annotator_cache_hits": run_hits}
+
+
+def _run_scenes(todo: list, workers: int, progress: bool, timer: _Timer) -> None:
+    """Build the scenes of ``todo`` (in a fork pool when ``workers`` > 1), adding their stage seconds."""
     from tqdm import tqdm
 
-    _JOB = _Job(reader, options, provider, annotator, output)
     bar = tqdm(total=len(todo), desc="scenes", unit="scene", disable=None if progress else True)
     pool = None
     try:
@@ -431,7 +472,11 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
             pool.terminate()
             pool.join()
         bar.close()
-        _JOB = None
+
+
+def _collect_stats(output: Path, selected: list[str], work: list, todo: list):
+    """Per-split record and annotator counts from every scene marker; requests and cache hits of the scenes
+    this run built."""
     split_stats = {sp: SplitStats() for sp in selected}
     annot_stats = {sp: AnnotatorStats() for sp in selected}
     built = {(sp, sc["name"]) for sp, sc in todo}
@@ -443,13 +488,13 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
         if (sp, scene["name"]) in built:
             run_requests += done["annotator"]["requests"]
             run_hits += done["annotator"]["cache_hits"]
-    skipped = len(work) - len(todo)
+    return split_stats, annot_stats, run_requests, run_hits
 
-    t1 = time.perf_counter()
-    for sp in selected:
-        files = [output / ".cache" / "scenes" / sp / f"{s['name']}.npz" for s in splits[sp]]
-        _assemble_gt(output / "gt" / f"{sp}.npz", files)
-    metadata = {
+
+def _metadata(reader, version: str, options: BuildOptions, provider, annotator, selected, split_stats,
+              annot_stats) -> dict:
+    """The dataset's ``metadata.json``."""
+    return {
         "schema_version": SCHEMA_VERSION, "dataroot": str(reader.dataroot), "version": version,
         "splits": {sp: split_stats[sp].records for sp in selected},
         "options": {"layout": options.layout, "views": options.views, "direct_ratio": options.direct_ratio,
@@ -473,10 +518,3 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
         "counts": {sp: vars(split_stats[sp]) for sp in selected},
         "cameras": list(CAMERAS),
     }
-    write_json(output / "metadata.json", metadata)
-    timer.add("writing", t1)
-    # requests and cache hits of this run only (a resumed scene cost nothing now)
-    return {"output": str(output), "splits": metadata["splits"], "scenes": len(work), "scenes_skipped": skipped,
-            "keyframes": sum(s.keyframes for s in split_stats.values()), "seconds": dict(timer.seconds),
-            "wall_s": time.perf_counter() - t_start, "workers": workers,
-            "annotator_requests": run_requests, "annotator_cache_hits": run_hits}

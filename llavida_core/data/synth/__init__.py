@@ -117,7 +117,7 @@ def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 
     """
     from llavida_core.data.synth import scenario, writer
     from llavida_core.data.synth.rig import CAMERA_CHANNELS, LIDAR_CHANNEL
-    from llavida_core.data.synth.tables import TableWriter, static_tables, token
+    from llavida_core.data.synth.tables import TableWriter, static_tables
 
     _validate(scenes, version, seed, density, image_size, jpeg_quality)
     root = Path(output)
@@ -158,16 +158,7 @@ def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 
         except BaseException:
             tables.abort()
             raise
-        # One map per location, listing every log recorded there.
-        by_location: dict[str, list[str]] = {}
-        for e in entries.values():
-            by_location.setdefault(e["location"], []).append(e["log_token"])
-        for location in sorted(by_location):
-            map_tok = token("map", location)
-            filename = f"maps/{map_tok}.png"
-            _write_map_png(stage / filename)
-            tables.add("map", {"token": map_tok, "log_tokens": by_location[location], "category": "semantic_prior",
-                               "filename": filename})
+        _write_maps(tables, stage, entries)
         counts = tables.counts()
         tables.close()
         scripts = {"schema_version": 1, "generator": "llavida synth-nuscenes", "options": options,
@@ -178,6 +169,26 @@ def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 
     finally:
         if stage.exists():
             shutil.rmtree(stage, ignore_errors=True)
+    return _summary(root, version, seed, density, entries, counts, n_files, n_bytes)
+
+
+def _write_maps(tables, stage: Path, entries: dict) -> None:
+    """One map per location, listing every log recorded there."""
+    from llavida_core.data.synth.tables import token
+
+    by_location: dict[str, list[str]] = {}
+    for e in entries.values():
+        by_location.setdefault(e["location"], []).append(e["log_token"])
+    for location in sorted(by_location):
+        map_tok = token("map", location)
+        filename = f"maps/{map_tok}.png"
+        _write_map_png(stage / filename)
+        tables.add("map", {"token": map_tok, "log_tokens": by_location[location], "category": "semantic_prior",
+                           "filename": filename})
+
+
+def _summary(root: Path, version: str, seed: int, density: int, entries: dict, counts: dict, n_files: int,
+             n_bytes: int) -> dict:
     per_kf = [e["annotations_per_keyframe"] for e in entries.values()]
     return {
         "root": str(root.resolve()), "version": version, "seed": seed, "density": density,

@@ -1,12 +1,15 @@
 """The backbone conformance suite: checks every backbone plugin must pass offline, on its ``test`` preset.
 
-Each ``check_*`` function takes a :class:`~llavida_core.backbone.Backbone` and a built
-:class:`~llavida_core.backbone.LoadedBackbone` (and a scratch directory where it writes), and raises
-AssertionError on a violation. ``tests/test_backbones_conformance.py`` runs them over every registered
-backbone; a third-party plugin can run them too::
+Shipped for plugin authors (as scikit-learn ships ``check_estimator``). Each ``check_*`` function takes a
+:class:`~llavida_core.backbone.Backbone` and a built :class:`~llavida_core.backbone.LoadedBackbone` (and a
+scratch directory where it writes), and raises AssertionError on a violation. Our own tests run them over
+every registered backbone (``tests/test_backbones_conformance.py``) and over a fourth backbone from a test
+package (``tests/test_backbones_fourth.py``); a third-party plugin's test is one line::
 
-    from tests.conformance import run_all
-    run_all(MyBackbone(), tmp_path)
+    from llavida_core.testing import run_all
+
+    def test_my_backbone_conforms(tmp_path):
+        run_all(MyBackbone(), tmp_path)
 """
 
 from __future__ import annotations
