@@ -35,10 +35,10 @@ def _fail(msg: str):
 def deepspeed_dict(config_file, *, per_device_batch: int, global_batch: int, max_grad_norm: float) -> dict:
     """The DeepSpeed JSON config accelerate builds from ``config_file``, its ``auto`` values filled as the
     Trainer fills them (micro batch, accumulation over the config's processes, clipping)."""
+    import dataclasses
+
     from accelerate.commands.config.config_args import load_config_from_file
     from accelerate.utils import DeepSpeedPlugin
-
-    import dataclasses
 
     cfg = load_config_from_file(str(config_file))
     opts = {k: v for k, v in dict(cfg.deepspeed_config).items() if k not in LAUNCHER_KEYS}

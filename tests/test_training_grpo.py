@@ -325,3 +325,23 @@ def test_grpo_on_two_processes_matches_one(sft_run, tmp_path):
     a, b = _weights(two / "grpo" / "model"), _weights(one / "grpo" / "model")
     for key in a:
         assert torch.allclose(a[key], b[key], atol=1e-5, rtol=1e-4), key
+
+
+@pytest.mark.slow
+def test_grpo_with_lora_checkpointing_and_tensorboard(sft_run, tmp_path):
+    """LoRA on the language model, activation checkpointing on (generation runs in eval mode between steps),
+    the rollout statistics in TensorBoard; the saved model is the merged one."""
+    from test_train_cli import _event_tags
+
+    from llavida_core.training.stages import run_recipe
+
+    dest = _copy(sft_run, tmp_path / "run")
+    (dest / "config.yaml").unlink()
+    cfg = _brevity_cfg(finetune="lora", gradient_checkpointing=True, report_to=["tensorboard"])
+    run_recipe(dest, cfg, load_registry(extra_plugins=[(brevity_reward, "brevity")]), ["build", "sft", "grpo"])
+    summary = json.loads((dest / "grpo" / "train_summary.json").read_text())
+    assert summary["model"]["finetune"] == "lora" and summary["steps"] == 2
+    assert {"train/loss", "train/reward", "train/reward_std", "train/kl", "train/clip_ratio",
+            "train/parse_rate"} <= _event_tags(dest / "grpo" / "trainer")
+    a, b = _weights(dest / "grpo" / "model"), _weights(dest / "sft" / "model")
+    assert a.keys() == b.keys() and any(not torch.equal(a[k], b[k]) for k in a)
