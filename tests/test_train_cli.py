@@ -327,3 +327,61 @@ def test_tpo_killed_while_writing_a_checkpoint_resumes_and_matches(run_dir, tmp_
     assert a.keys() == b.keys()
     for key in a:
         assert torch.allclose(a[key], b[key], atol=1e-6), key
+
+
+def _kill_when(cmd, env, log: Path, ready, delay: float, timeout: float = 300) -> bool:
+    """Run ``cmd``; ``delay`` s after ``ready(stderr so far)`` holds, SIGKILL it (no cleanup runs). True when it
+    was killed, False when it finished first."""
+    import signal
+    import time
+
+    with log.open("w") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
+    t_end = time.monotonic() + timeout
+    while proc.poll() is None and not ready(log.read_text(errors="replace")) and time.monotonic() < t_end:
+        time.sleep(0.02)
+    time.sleep(delay)
+    if proc.poll() is not None:
+        return False
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    return True
+
+
+def test_killed_at_any_instant_the_rerun_ends_with_the_uninterrupted_results(run_dir, tmp_path):
+    """SIGKILL at seeded random instants inside every stage of one run directory (synthesis and build, SFT, SFT
+    the moment its last checkpoint folder appears (mid-save), pairs, TPO, eval), the same command rerun after
+    each kill: the last rerun finishes, and its SFT and TPO weights, samples and report are the uninterrupted
+    run's."""
+    import random
+
+    dest = tmp_path / "run"
+    cmd = [sys.executable, "-m", "llavida_core.cli", "train", "--backbone", "qwen25vl", "--preset", "test",
+           "--output", str(dest)]
+    env = {**os.environ}
+    rng = random.Random(0)
+    last_checkpoint = dest / ".partial" / "sft" / "trainer" / f"checkpoint-{SFT_STEPS}"
+    plan = [(lambda e: "[build] running" in e, rng.uniform(0.0, 1.5)),
+            (lambda e: "[sft] running" in e, rng.uniform(0.0, 1.5)),
+            (lambda e: last_checkpoint.exists(), 0.0),
+            (lambda e: "[pairs] running" in e, rng.uniform(0.0, 0.05)),
+            (lambda e: "[tpo] running" in e, rng.uniform(0.0, 0.4)),
+            (lambda e: "[eval] running" in e, rng.uniform(0.0, 0.4))]
+    killed = [_kill_when(cmd, env, tmp_path / "stderr.log", ready, delay) for ready, delay in plan]
+    assert sum(killed) >= 4, killed  # most kills landed before the run could finish
+    res = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=400, check=False)
+    assert res.returncode == 0, res.stderr[-3000:]
+    for stage in ("sft", "tpo"):
+        a, b = _weights(dest / stage / "model"), _weights(run_dir / stage / "model")
+        assert a.keys() == b.keys()
+        for key in a:
+            assert torch.allclose(a[key], b[key], atol=1e-5), (stage, key)
+    samples = [json.loads(line)["texts"] for line in (dest / "pairs" / "samples.jsonl").read_text().splitlines()]
+    assert samples == [json.loads(line)["texts"]
+                       for line in (run_dir / "pairs" / "samples.jsonl").read_text().splitlines()]
+    ours, theirs = (json.loads((d / "eval" / "report.json").read_text())["standstill"] for d in (dest, run_dir))
+    assert ours.keys() == theirs.keys()
+    for stage in ours:
+        for protocol in ("stp3", "uniad"):
+            assert ours[stage][protocol]["l2"]["avg"] == pytest.approx(theirs[stage][protocol]["l2"]["avg"], abs=1e-6)
+    assert not (dest / ".partial").exists()
