@@ -110,6 +110,14 @@ class SFTConfig(TrainCommon):
     select_subset: Literal["first", "spread"] = "first"  # which select_max_samples (as eval.subset)
 
 
+def _check_from_sft(cfg: TrainCommon, stage: str) -> None:
+    """What a stage that trains on from the SFT model (its reference) refuses."""
+    if cfg.finetune == "qlora":
+        raise ValueError(f"{stage}.finetune qlora is not supported (the SFT model is the reference); use lora")
+    if cfg.freeze_vision is False and cfg.lr_vision == 0:
+        raise ValueError(f"{stage}.freeze_vision is false but {stage}.lr_vision is 0")
+
+
 class TPOConfig(TrainCommon):
     lr_vision: float = Field(0.0, ge=0)
     epochs: float = Field(1, gt=0)
@@ -140,10 +148,7 @@ class TPOConfig(TrainCommon):
 
     @model_validator(mode="after")
     def _vision(self):
-        if self.finetune == "qlora":
-            raise ValueError("tpo.finetune qlora is not supported (the SFT model is the reference); use lora")
-        if self.freeze_vision is False and self.lr_vision == 0:
-            raise ValueError("tpo.freeze_vision is false but tpo.lr_vision is 0")
+        _check_from_sft(self, "tpo")
         return self
 
 
@@ -175,10 +180,7 @@ class GRPOConfig(TrainCommon):
 
     @model_validator(mode="after")
     def _grpo(self):
-        if self.finetune == "qlora":
-            raise ValueError("grpo.finetune qlora is not supported (the SFT model is the reference); use lora")
-        if self.freeze_vision is False and self.lr_vision == 0:
-            raise ValueError("grpo.freeze_vision is false but grpo.lr_vision is 0")
+        _check_from_sft(self, "grpo")
         if self.max_length is not None:
             raise ValueError("grpo.max_length is not used (answers are capped by grpo.max_new_tokens); leave it unset")
         if self.iterations > 1 and self.save_steps % self.iterations:

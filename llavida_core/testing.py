@@ -80,7 +80,9 @@ def _image_token_id(loaded: LoadedBackbone) -> int:
 
 
 def _model_inputs(batch: dict) -> dict:
-    return {k: v for k, v in batch.items() if k != "span_ids"}
+    from llavida_core.backbones.encoding import model_inputs
+
+    return model_inputs(batch, labels=True)
 
 
 def _forward(loaded: LoadedBackbone, encoded: list[Encoded], **kw):

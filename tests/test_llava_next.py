@@ -178,7 +178,7 @@ def test_six_view_train_step_and_generation(loaded):
     msgs, images = _messages(6), _images([(90, 160)] * 6, seed=1)
     batch = lb.collate([lb.encode(msgs, images, ANSWER), lb.encode(msgs[1:], images, ANSWER)])
     lb.model.train()
-    out = lb.model(**model_inputs(batch))
+    out = lb.model(**model_inputs(batch, labels=True))
     out.loss.backward()
     assert torch.isfinite(out.loss) and lb.model.model.image_newline.grad.abs().sum() > 0
     lb.model.eval()

@@ -75,7 +75,6 @@ class HFLoadedBackbone(LoadedBackbone):
         import torch
 
         batch = encoding.model_inputs(self.collate(items, padding_side="left"))
-        batch.pop("labels", None)
         generate_kwargs.setdefault("max_new_tokens", 64)
         generate_kwargs.setdefault("pad_token_id", self.pad_token_id)
         with torch.no_grad():

@@ -23,9 +23,12 @@ from typing import Any
 from llavida_core.answer import SPAN_OTHER, SPAN_PROMPT, token_span_ids
 from llavida_core.backbone import Encoded
 
-# Keys padded along the sequence; every other tensor is concatenated along dim 0 (pixels, grids).
+# Keys padded along the sequence (with this fill; None: the pad token); every other tensor is concatenated
+# along dim 0 (pixels, grids).
 SEQUENCE_KEYS = {"input_ids": None, "attention_mask": 0, "labels": -100, "span_ids": SPAN_PROMPT,
                  "mm_token_type_ids": 0, "token_type_ids": 0}
+# llavida's own batch fields: never passed to the model.
+LLAVIDA_KEYS = ("span_ids", "loss_weights", "ref_logps")
 ANSWER_SENTINEL = "\x00LLAVIDA_ANSWER\x00"
 
 
@@ -173,6 +176,8 @@ def collate(items: list[Encoded], *, pad_token_id: int, padding_side: str = "rig
     return batch
 
 
-def model_inputs(batch: dict[str, Any]) -> dict[str, Any]:
-    """The batch without llavida's own fields (``span_ids``), ready for ``model(**inputs)``."""
-    return {k: v for k, v in batch.items() if k != "span_ids"}
+def model_inputs(batch: dict[str, Any], *, labels: bool = False) -> dict[str, Any]:
+    """The batch without llavida's own fields (:data:`LLAVIDA_KEYS`), ready for ``model(**inputs)`` or
+    ``generate``; ``labels=True`` keeps ``labels`` (the model then computes its own loss)."""
+    drop = LLAVIDA_KEYS if labels else (*LLAVIDA_KEYS, "labels")
+    return {k: v for k, v in batch.items() if k not in drop}

@@ -28,8 +28,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-SEQUENCE_KEYS = ("input_ids", "attention_mask", "mm_token_type_ids", "token_type_ids")
-LLAVIDA_KEYS = ("span_ids", "labels", "loss_weights", "ref_logps")
+from llavida_core.backbones.encoding import LLAVIDA_KEYS, SEQUENCE_KEYS, model_inputs
+
+# Model inputs along the sequence (sliced past a cached prefix): the padded sequence keys that reach the model.
+SLICED_KEYS = tuple(k for k in SEQUENCE_KEYS if k not in (*LLAVIDA_KEYS, "labels"))
 
 
 # ---------------------------------------------------------------- small helpers
@@ -211,7 +213,7 @@ class DecodeState:
 
 
 def _slice_sequence(inputs: dict, start: int) -> dict:
-    return {k: (v[:, start:] if k in SEQUENCE_KEYS else v) for k, v in inputs.items()}
+    return {k: (v[:, start:] if k in SLICED_KEYS else v) for k, v in inputs.items()}
 
 
 def _to(batch: dict, device) -> dict:
@@ -234,9 +236,8 @@ def prefill(loaded, items: list, *, prefix_cache: PrefixCache | None = None, exp
         image_id = image_token_id(loaded)
         limit = min(text_prefix_length(r, image_id) for r in rows)
         p = common_prefix_length(rows, limit)
-    suffix = [Encoded(inputs=_slice_sequence({k: v for k, v in it.inputs.items() if k not in LLAVIDA_KEYS}, p))
-              for it in items]
-    batch = {k: v for k, v in loaded.collate(suffix, padding_side="left").items() if k not in LLAVIDA_KEYS}
+    suffix = [Encoded(inputs=_slice_sequence(model_inputs(it.inputs), p)) for it in items]
+    batch = model_inputs(loaded.collate(suffix, padding_side="left"))
     batch = _to(batch, device)
     b = len(items)
     prefix_ids = rows[0][:p].to(device)

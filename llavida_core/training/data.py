@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from llavida_core.backbones.encoding import model_inputs  # noqa: F401  (the one copy, re-exported for stages)
 from llavida_core.errors import UserError
 
 
@@ -169,9 +170,7 @@ class PairCollator:
         return batch
 
 
-def model_inputs(batch: dict) -> dict:
-    """A batch without llavida's own fields, ready for ``model(**inputs)`` / ``generate``."""
-    return {k: v for k, v in batch.items() if k not in ("span_ids", "loss_weights", "ref_logps", "labels")}
+
 
 
 class DatasetDir:

@@ -14,14 +14,12 @@ run on several processes draw the same answers as one uninterrupted process.
 from __future__ import annotations
 
 import hashlib
-import time
 from pathlib import Path
 
 import numpy as np
 
 from llavida_core.answer import parse_answer
 from llavida_core.io import write_json
-from llavida_core.training import checkpoints
 from llavida_core.training.data import EncodedDataset, TokenCounter, load_images
 
 
@@ -88,7 +86,7 @@ class _IndexCollator:
 
 def run_grpo(ctx) -> None:
     from llavida_core.training import trl_seam
-    from llavida_core.training.pipeline import is_main
+    from llavida_core.training.pipeline import world
     from llavida_core.training.sampling import encode_prompts
     from llavida_core.training.sft import prepare_model
     from llavida_core.training.tpo import pick_prompts
@@ -120,14 +118,11 @@ def run_grpo(ctx) -> None:
         lr_parts={"lr_llm": g.lr_llm, "lr_vision": g.lr_vision, "lr_projector": g.lr_projector},
         grpo={"beta": g.beta, "clip_eps": g.clip_eps, "iterations": g.iterations, "rollout": rollout,
               "reference": reference})
-    t0 = time.perf_counter()
-    result, resume = trl_seam.train(trainer, trainer_dir)
-    seconds = time.perf_counter() - t0
-    if not is_main():
+    done = rt.train_and_save(trainer, trainer_dir, policy, "grpo", {"reference": "sft/model"})
+    if done is None:
         return
-    checkpoints.save_model(policy, work / "model", backbone=rt.backbone.name, data_options=rt.dataset().options,
-                           stage="grpo", extra={"reference": "sft/model"}, dtype=rt.save_dtype())
-    processes = trl_seam.world_size()
+    result, resume, seconds = done["result"], done["resume"], done["seconds"]
+    processes = world()
     logged = [e for e in trainer.state.log_history if "reward" in e]
     write_json(work / "train_summary.json", {
         "prompts": len(prompts), "steps": trainer.state.global_step, "group_size": g.group_size, "beta": g.beta,

@@ -8,15 +8,8 @@ padding and are deterministic for a seed and batch size: the RNG is re-seeded pe
 
 from __future__ import annotations
 
-from collections.abc import Iterable
-
 from llavida_core.answer import DIRECT_TRIGGER
-
-
-def _tqdm(iterable, **kwargs):
-    from tqdm.auto import tqdm
-
-    return tqdm(iterable, disable=None, **kwargs)
+from llavida_core.inference.sampling import _batches, _tqdm  # noqa: F401  (one copy; _tqdm used by the stages)
 
 
 def _pad_token_id(loaded) -> int:
@@ -86,11 +79,6 @@ def _generate(loaded, encoded: list, *, max_new_tokens: int, num_return_sequence
         model.train(was_training)
     new = out[:, batch["input_ids"].shape[1]:].cpu()
     return loaded.tokenizer.batch_decode(new, skip_special_tokens=True)
-
-
-def _batches(n: int, size: int) -> Iterable[tuple[int, range]]:
-    for b, start in enumerate(range(0, n, size)):
-        yield b, range(start, min(n, start + size))
 
 
 def sample_answers(loaded, encoded_prompts: list, k: int, temperature: float, max_new_tokens: int, seed: int,

@@ -121,7 +121,7 @@ def select_checkpoint(ctx, backbone, cands: list[Path], *, val_samples, lora: bo
 
 def run_sft(ctx) -> None:
     from llavida_core.training import trl_seam
-    from llavida_core.training.pipeline import is_main
+    from llavida_core.training.pipeline import is_main, world
 
     cfg = ctx.config
     rt = ctx.state["runtime"]
@@ -160,7 +160,7 @@ def run_sft(ctx) -> None:
     checkpoints.save_model(best, work / "model", backbone=backbone.name, data_options=dataset.options,
                            stage="sft", extra={"checkpoint": selection["selected"]}, dtype=rt.save_dtype())
     write_json(work / "selection.json", selection)
-    processes = trl_seam.world_size()
+    processes = world()
     write_json(work / "train_summary.json", {
         "samples": len(train), "dropped_too_long": too_long, "steps": trainer.state.global_step,
         "resumed_from": Path(resume).name if resume else None, "seconds": round(seconds, 2),

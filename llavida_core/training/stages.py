@@ -146,6 +146,22 @@ class Runtime:
         check_digests(model_dir)
         return self.backbone.load(str(model_dir), self.backbone_options)
 
+    def train_and_save(self, trainer, trainer_dir: Path, policy, stage: str, extra: dict) -> dict | None:
+        """``trainer.train()`` (resuming from the last complete checkpoint), then, on the main process, the
+        policy saved as ``<stage>/model``; returns ``{"result", "resume", "seconds"}`` (None off the main one)."""
+        import time
+
+        from llavida_core.training import checkpoints, trl_seam
+
+        t0 = time.perf_counter()
+        result, resume = trl_seam.train(trainer, trainer_dir)
+        seconds = time.perf_counter() - t0
+        if not is_main():
+            return None
+        checkpoints.save_model(policy, self.ctx.work / "model", backbone=self.backbone.name,
+                               data_options=self.dataset().options, stage=stage, extra=extra, dtype=self.save_dtype())
+        return {"result": result, "resume": resume, "seconds": seconds}
+
     def reward(self):
         """The run's composed reward (``rewards``, or ``tpo.reward`` alone): TPO's ranking, GRPO's objective."""
         from llavida_core.reward import compose

@@ -139,7 +139,7 @@ def encode_pair(loaded, row: dict, max_answer_words: int | None) -> dict:
 
 def run_tpo(ctx) -> None:
     from llavida_core.training import trl_seam
-    from llavida_core.training.pipeline import is_main
+    from llavida_core.training.pipeline import is_main, world
     from llavida_core.training.sft import prepare_model
 
     cfg, rt = ctx.config, ctx.state["runtime"]
@@ -170,14 +170,11 @@ def run_tpo(ctx) -> None:
         collator=PairCollator(policy, counter), module_keys=rt.backbone.module_keys, processor=policy.processor,
         callbacks=rt.callbacks("tpo"), beta=cfg.tpo.beta, rpo_alpha=cfg.tpo.rpo_alpha,
         lr_parts={"lr_llm": cfg.tpo.lr_llm, "lr_vision": cfg.tpo.lr_vision, "lr_projector": cfg.tpo.lr_projector})
-    t0 = time.perf_counter()
-    result, resume = trl_seam.train(trainer, trainer_dir)
-    seconds = time.perf_counter() - t0
-    if not is_main():
+    done = rt.train_and_save(trainer, trainer_dir, policy, "tpo", {"reference": "sft/model"})
+    if done is None:
         return
-    checkpoints.save_model(policy, work / "model", backbone=rt.backbone.name, data_options=rt.dataset().options,
-                           stage="tpo", extra={"reference": "sft/model"}, dtype=rt.save_dtype())
-    processes = trl_seam.world_size()
+    result, resume, seconds = done["result"], done["resume"], done["seconds"]
+    processes = world()
     write_json(work / "train_summary.json", {
         "pairs": len(rows), "steps": trainer.state.global_step, "beta": cfg.tpo.beta, "rpo_alpha": cfg.tpo.rpo_alpha,
         "resumed_from": Path(resume).name if resume else None, "seconds": round(seconds, 2),

@@ -37,18 +37,13 @@ from llavida_core.training.loss import (
     token_nll,
     weighted_sum,
 )
+from llavida_core.training.pipeline import world
 
 _WRAPPER_PARTS = re.compile(r"(^|\.)(base_model\.model|_fsdp_wrapped_module|_checkpoint_wrapped_module|module)\.")
 
 
 def bf16_supported() -> bool:
     return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-
-
-def world_size() -> int:
-    import os
-
-    return int(os.environ.get("WORLD_SIZE", "1"))
 
 
 def grad_accum_steps(global_batch: int, per_device_batch: int, processes: int) -> int:
@@ -77,7 +72,7 @@ def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None 
     return TrainingArguments(
         output_dir=str(output_dir),
         per_device_train_batch_size=cfg.per_device_batch,
-        gradient_accumulation_steps=grad_accum_steps(cfg.global_batch, cfg.per_device_batch, world_size()),
+        gradient_accumulation_steps=grad_accum_steps(cfg.global_batch, cfg.per_device_batch, world()),
         num_train_epochs=float(cfg.epochs),
         learning_rate=cfg.lr_llm,
         lr_scheduler_type=cfg.lr_scheduler,
@@ -117,15 +112,9 @@ def _clean_name(name: str) -> str:
 
 
 def module_part(module_keys, name: str) -> str:
-    """vision / projector / language by the *longest* matching prefix (a projector can sit inside the
-    vision tower's prefix, as Qwen2.5-VL's ``model.visual.merger.`` does); unmatched names are language."""
-    name = _clean_name(name)
-    best, part = -1, "language"
-    for candidate in ("vision", "projector", "language"):
-        for prefix in getattr(module_keys, candidate):
-            if name.startswith(prefix) and len(prefix) > best:
-                best, part = len(prefix), candidate
-    return part
+    """:meth:`ModuleKeys.part_of <llavida_core.backbone.ModuleKeys.part_of>` (the longest matching prefix) of a
+    parameter name seen through peft / FSDP / checkpointing wrappers; unmatched names are language."""
+    return module_keys.part_of(_clean_name(name)) or "language"
 
 
 def parameter_groups(model, module_keys, *, lr_llm: float, lr_vision: float, lr_projector: float | None,
