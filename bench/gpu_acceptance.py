@@ -12,7 +12,7 @@ One command on one 80 GB GPU (about 10 minutes), everything real-shaped: the pap
 Usage (from the repository root)::
 
     python bench/gpu_acceptance.py --output bench-acceptance.json            # GPU: the whole thing
-    python bench/gpu_acceptance.py --device cpu --dtype float32 --tiny       # CPU smoke run (CI, seconds)
+    python bench/gpu_acceptance.py --device cpu --dtype float32 --tiny --views front  # CPU smoke run (CI)
 
 A section that runs out of memory is recorded as ``{"error": "out of memory"}`` and the next one runs.
 """
@@ -36,15 +36,16 @@ def latency_module():
     return module
 
 
-def real_inputs(lat, spec, config, name: str, answer_tokens: int, dtype, device):
-    """A real-shaped SFT sample: the six-view prompt + ``answer_tokens`` answer ids, prompt labels masked."""
+def real_inputs(lat, spec, config, name: str, answer_tokens: int, dtype, device, views: str = "all"):
+    """A real-shaped SFT sample: the six-view prompt (``views="front"``: the front view only) +
+    ``answer_tokens`` answer ids, prompt labels masked."""
     import torch
 
     from llavida_core.prompts import PromptOptions, prompt_messages
 
     ids = lat.Ids(lat.VOCAB[name], config)
-    kwargs, counts, wrappers = lat.image_inputs(spec, config, 6)
-    messages = prompt_messages(lat.sample_record(), PromptOptions(layout="paper", views="all"))
+    kwargs, counts, wrappers = lat.image_inputs(spec, config, 6 if views == "all" else 1)
+    messages = prompt_messages(lat.sample_record(), PromptOptions(layout="paper", views=views))
     inputs = lat.encode_prompt(spec, ids, messages, counts, wrappers, "", mm_types=name == "qwen25vl")
     prompt_len = inputs["input_ids"].shape[1]
     answer = torch.tensor([[1000 + i % 5000 for i in range(answer_tokens)]], dtype=torch.long)
@@ -99,7 +100,7 @@ def sft_steps(lat, spec, config, name, args, device, dtype, *, lora: bool) -> di
         model.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=1e-6)
-    inputs, labels, vision = real_inputs(lat, spec, config, name, args.answer_tokens, dtype, device)
+    inputs, labels, vision = real_inputs(lat, spec, config, name, args.answer_tokens, dtype, device, args.views)
     weights = (labels != -100).float()
     times = []
     for step in range(args.steps + 1):
@@ -131,7 +132,7 @@ def tpo_sampling(lat, spec, config, name, args, device, dtype) -> dict:
 
     model = lat.build_model(spec, config, device, dtype)
     shim = lat.Shim(model, spec)
-    inputs, _, vision = real_inputs(lat, spec, config, name, 0, dtype, device)
+    inputs, _, vision = real_inputs(lat, spec, config, name, 0, dtype, device, args.views)
     item = Encoded(inputs={k: v.cpu() for k, v in inputs.items()})
     n = args.sample_tokens
     with torch.inference_mode():
@@ -169,6 +170,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--steps", type=int, default=3, help="measured SFT steps per setting")
     parser.add_argument("--answer-tokens", type=int, default=118, help="the direct answer's Qwen tokens")
     parser.add_argument("--k", type=int, default=16)
+    parser.add_argument("--views", choices=("all", "front"), default="all",
+                        help="SFT and sampling prompts: six views (the paper's) or the front one (the CPU smoke run: "
+                             "with the real vocabulary, six views' logits alone take ~13 GB in float32)")
     parser.add_argument("--sample-tokens", type=int, default=118)
     parser.add_argument("--sections", default="sft_lora,sft_full_gc,tpo_sampling,latency")
     parser.add_argument("--output", type=Path, default=None)

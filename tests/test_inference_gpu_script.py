@@ -59,11 +59,12 @@ def test_gpu_acceptance_script_cpu_smoke(tmp_path):
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     out = tmp_path / "acceptance.json"
+    # the front view only: six views' logits over the real 152 k vocabulary took 13 GB of CI memory
     res = module.main(["--device", "cpu", "--dtype", "float32", "--tiny", "--steps", "1", "--answer-tokens", "8",
-                       "--k", "4", "--sample-tokens", "3", "--output", str(out)])
+                       "--k", "4", "--sample-tokens", "3", "--views", "front", "--output", str(out)])
     assert json.loads(out.read_text()) == json.loads(json.dumps(res))
     for section in ("sft_lora", "sft_full_gc"):
-        assert res[section]["step_s"] > 0 and res[section]["vision_tokens"] == 6 * 700
+        assert res[section]["step_s"] > 0 and res[section]["vision_tokens"] == 700
         assert res[section]["tokens_per_step"] > res[section]["vision_tokens"]
     assert res["sft_lora"]["trainable_parameters"] < res["sft_full_gc"]["trainable_parameters"]
     assert res["tpo_sampling"]["k"] == 4 and res["tpo_sampling"]["answer_tokens_per_s"] > 0
