@@ -72,10 +72,20 @@ class LoadedBackbone(abc.ABC):
     spec: Backbone
     model: Any
     processor: Any
+    options: BackboneOptions | None = None  # the load options it was built with
 
     @property
     def tokenizer(self):
         return getattr(self.processor, "tokenizer", self.processor)
+
+    @property
+    def image_token(self) -> str | None:
+        """The placeholder the chat template writes per image (the backbone's)."""
+        return self.spec.image_token
+
+    def processor_kwargs(self) -> dict:
+        """Keyword arguments the processor is called with (pixel budgets); none by default."""
+        return {}
 
     @abc.abstractmethod
     def encode(self, messages: list[dict], images: list, answer: str | None = None) -> Encoded:
@@ -105,6 +115,25 @@ class Backbone(abc.ABC):
     template: ClassVar[str]  # name of its registered chat template
     options: ClassVar[type[BackboneOptions]] = BackboneOptions
     module_keys: ClassVar[ModuleKeys]
+    image_token: ClassVar[str | None] = None  # the placeholder the chat template writes per image
+
+    def parse_options(self, options: BackboneOptions | dict | None) -> BackboneOptions:
+        """The load options from a config dict (``backbone_options``), validated by :attr:`options`
+        (UserError naming the option)."""
+        if options is None:
+            return self.options()
+        if isinstance(options, dict):
+            from pydantic import ValidationError
+
+            from llavida_core.errors import UserError
+
+            try:
+                return self.options(**options)
+            except ValidationError as err:
+                first = err.errors()[0]
+                raise UserError(f"backbone {self.name} option {'.'.join(map(str, first['loc']))}: "
+                                f"{first['msg']}") from None
+        return options
 
     @abc.abstractmethod
     def real_config(self) -> dict:

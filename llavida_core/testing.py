@@ -63,11 +63,11 @@ def sample(n_images: int, *, direct: bool = False, seed: int = 0):
 
 
 def _image_token(loaded: LoadedBackbone) -> str:
-    return getattr(loaded, "image_token", None) or getattr(loaded.processor, "image_token", None)
+    return loaded.image_token or getattr(loaded.processor, "image_token", None)
 
 
 def _processor_kwargs(loaded: LoadedBackbone) -> dict:
-    return loaded.processor_kwargs() if hasattr(loaded, "processor_kwargs") else {}
+    return loaded.processor_kwargs()
 
 
 def _image_token_id(loaded: LoadedBackbone) -> int:
@@ -210,7 +210,7 @@ def check_model_roundtrip(backbone: Backbone, loaded: LoadedBackbone, tmp: Path)
     out = Path(tmp) / "model"
     loaded.save(out)
     assert (out / "config.json").is_file() and (out / "chat_template.jinja").is_file()
-    again = backbone.load(str(out), getattr(loaded, "options", None))
+    again = backbone.load(str(out), loaded.options)
     assert type(again.model) is type(loaded.model)
     enc_a, enc_b = loaded.encode(*sample(2)), again.encode(*sample(2))
     for key in enc_a.inputs:

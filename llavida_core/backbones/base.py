@@ -49,10 +49,6 @@ class HFLoadedBackbone(LoadedBackbone):
         self.options = options
 
     @property
-    def image_token(self) -> str:
-        return self.spec.image_token
-
-    @property
     def pad_token_id(self) -> int:
         tok = self.tokenizer
         return tok.pad_token_id if tok.pad_token_id is not None else tok.eos_token_id
@@ -151,19 +147,6 @@ class HFBackbone(Backbone):
     def real_config(self) -> dict:
         return vendored_config(self.config_package, self.config_file)
 
-    def parse_options(self, options: BackboneOptions | dict | None) -> BackboneOptions:
-        if options is None:
-            return self.options()
-        if isinstance(options, dict):
-            from pydantic import ValidationError
-
-            try:
-                return self.options(**options)
-            except ValidationError as err:
-                first = err.errors()[0]
-                raise UserError(f"backbone {self.name} option {'.'.join(map(str, first['loc']))}: "
-                                f"{first['msg']}") from None
-        return options
 
     def load(self, source: str, options: BackboneOptions | dict | None = None, *,
              quantization: str | None = None) -> HFLoadedBackbone:

@@ -12,17 +12,11 @@ from llavida_core.cli import get_registry
 
 def backbone_row(registration) -> dict:
     """One backbone's listing: what it is, where it comes from, and its options schema."""
-    backbone = registration.obj
-    options = getattr(backbone, "options", None)
-    default_tiler = None
-    schema = None
-    if options is not None and hasattr(options, "model_json_schema"):
-        schema = options.model_json_schema()
-        default_tiler = options.model_fields.get("tiler").default if "tiler" in options.model_fields else None
-    return {"name": registration.name, "checkpoint": getattr(backbone, "checkpoint", None),
-            "template": getattr(backbone, "template", None), "tiler": default_tiler,
-            "plugin": registration.plugin, "version": registration.version,
-            "presets": list(getattr(backbone, "presets", PRESETS)), "options": schema}
+    backbone = registration.obj  # a Backbone: every field below is part of its ABC
+    options = backbone.options
+    return {"name": registration.name, "checkpoint": backbone.checkpoint, "template": backbone.template,
+            "tiler": options.model_fields["tiler"].default, "plugin": registration.plugin,
+            "version": registration.version, "presets": list(PRESETS), "options": options.model_json_schema()}
 
 
 def listing(registry) -> list[dict]:

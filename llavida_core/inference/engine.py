@@ -72,7 +72,7 @@ def image_token_id(loaded) -> int | None:
         value = getattr(config, name, None)
         if isinstance(value, int):
             return value
-    token = getattr(loaded, "image_token", None) or getattr(getattr(loaded, "spec", None), "image_token", None)
+    token = loaded.image_token
     if token is None:
         return None
     tid = loaded.tokenizer.convert_tokens_to_ids(token)

@@ -67,8 +67,7 @@ class Runtime:
         self.registry = registry
         self.config: RunConfig = ctx.config
         self.backbone = registry.backbone(self.config.backbone)
-        self.backbone_options = self.backbone.parse_options(dict(self.config.backbone_options)) \
-            if hasattr(self.backbone, "parse_options") else None
+        self.backbone_options = self.backbone.parse_options(dict(self.config.backbone_options))
         self._callbacks = callbacks or {}
         self._dataset = None
         self._samples: dict = {}
@@ -120,7 +119,7 @@ class Runtime:
         checkpoint's own (a bf16 checkpoint trained in float32 is saved in bf16); None keeps them as trained."""
         from llavida_core.backbones.loading import checkpoint_dtype
 
-        chosen = getattr(self.backbone_options, "save_dtype", "auto")
+        chosen = self.backbone_options.save_dtype
         if chosen != "auto":
             return chosen
         return checkpoint_dtype(self.config.model) if self.config.model is not None else None
