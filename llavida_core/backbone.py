@@ -87,6 +87,14 @@ class LoadedBackbone(abc.ABC):
         """Keyword arguments the processor is called with (pixel budgets); none by default."""
         return {}
 
+    def positions(self):
+        """Position ids for the prefix-cached decoder (``prompt(ids, mask, batch) -> (positions, delta)``,
+        ``step(text_index, delta)``): by default 1-D, or the model's own 3-D ``get_rope_index`` (Qwen2-VL
+        family) when it has one (``llavida_core.inference.engine.Positions``)."""
+        from llavida_core.inference.engine import Positions
+
+        return Positions(self.model)
+
     @abc.abstractmethod
     def encode(self, messages: list[dict], images: list, answer: str | None = None) -> Encoded:
         """Encode a conversation. With ``answer``, the assistant turn is appended and labelled

@@ -102,7 +102,9 @@ def common_prefix_length(rows: list, limit: int) -> int:
 
 # ---------------------------------------------------------------- positions
 class Positions:
-    """Position ids of a backbone: 1-D, or Qwen2-VL-style 3-D mrope when the model has ``get_rope_index``."""
+    """Position ids of a backbone: 1-D, or Qwen2-VL-style 3-D mrope when the model has ``get_rope_index``.
+    The default of :meth:`LoadedBackbone.positions <llavida_core.backbone.LoadedBackbone.positions>`; a family
+    with another position scheme returns its own object with ``prompt`` and ``step``."""
 
     def __init__(self, model):
         inner = getattr(model, "model", None)
@@ -210,6 +212,7 @@ class DecodeState:
     ids: Any  # (B, L) prompt ids as the model saw them (for warpers that read the context)
     prompt_tokens: list[int] = field(default_factory=list)
     prefix_tokens: int = 0
+    positions: Any = None  # the backbone's Positions (its ``step`` places each decoded token)
 
 
 def _slice_sequence(inputs: dict, start: int) -> dict:
@@ -244,7 +247,8 @@ def prefill(loaded, items: list, *, prefix_cache: PrefixCache | None = None, exp
     full_ids = torch.cat([prefix_ids.reshape(1, -1).expand(b, p), batch["input_ids"]], dim=1)
     full_mask = torch.cat([torch.ones(b, p, dtype=batch["attention_mask"].dtype, device=device),
                            batch["attention_mask"]], dim=1)
-    positions, delta = Positions(model).prompt(full_ids, full_mask, batch)
+    scheme = loaded.positions()
+    positions, delta = scheme.prompt(full_ids, full_mask, batch)
     cache = prefix_cache.cache_for(prefix_ids, b) if p else DynamicCache(config=model.config)
     kwargs = {k: v for k, v in batch.items() if k not in ("input_ids", "attention_mask")}
     out = model(input_ids=batch["input_ids"], attention_mask=full_mask, position_ids=positions[..., p:],
@@ -259,7 +263,7 @@ def prefill(loaded, items: list, *, prefix_cache: PrefixCache | None = None, exp
                                                           (logits, full_mask, text_index, delta, full_ids))
         prompt_tokens = [n for n in prompt_tokens for _ in range(expand)]
     return DecodeState(cache=cache, logits=logits, mask=full_mask, text_index=text_index, delta=delta,
-                       ids=full_ids, prompt_tokens=prompt_tokens, prefix_tokens=p)
+                       ids=full_ids, prompt_tokens=prompt_tokens, prefix_tokens=p, positions=scheme)
 
 
 def logits_warpers(loaded, *, do_sample: bool, temperature: float = 1.0, top_p: float = 1.0):
@@ -337,7 +341,8 @@ def decode(loaded, state: DecodeState, *, max_new_tokens: int, min_new_tokens: i
         context = torch.cat([context, nxt[:, None]], dim=1)
         state.mask = torch.cat([state.mask, torch.ones(b, 1, dtype=state.mask.dtype, device=device)], dim=1)
         res = model(input_ids=nxt[:, None], attention_mask=state.mask,
-                    position_ids=Positions.step(state.text_index, state.delta), cache=state.cache, use_cache=True)
+                    position_ids=state.positions.step(state.text_index, state.delta), cache=state.cache,
+                    use_cache=True)
         state.text_index = state.text_index + 1
         logits = res.logits[:, -1].to(copy=True, dtype=torch.float32)
     tokens = torch.stack(out, dim=1) if out else torch.zeros(b, 0, dtype=torch.long, device=device)
