@@ -1,7 +1,8 @@
 """The one module that touches transformers' ``Trainer`` (pinned: transformers 5.27.1, trl 1.20.0).
 
-Two ``Trainer`` subclasses, overriding only public, documented extension points
-(``get_batch_samples``, ``compute_loss``, ``create_optimizer``, ``loss_is_scaled_for_ga``):
+Three ``Trainer`` subclasses, overriding only public, documented extension points
+(``get_batch_samples``, ``compute_loss``, ``create_optimizer``, ``loss_is_scaled_for_ga``); GRPO with μ > 1 also
+overrides ``_get_train_sampler``, a private hook of transformers 5.27 that trl's own trainers override the same way:
 
 - :class:`WeightedSFTTrainer`: the span-weighted loss of §3.3, normalised by Σw of the global batch
   (all micro-batches of an optimizer step on all processes), so gradient accumulation and DDP/FSDP/ZeRO
