@@ -287,6 +287,11 @@ class Shim:
     def collate(self, items, *, padding_side="left"):
         return self._encoding.collate(items, pad_token_id=0, padding_side=padding_side)
 
+    def positions(self):  # LoadedBackbone's default: the engine's 1-D / get_rope_index scheme
+        from llavida_core.inference.engine import Positions
+
+        return Positions(self.model)
+
 
 # ---------------------------------------------------------------- timing
 def run_backbone(name: str, args, device, dtype) -> dict:
