@@ -111,7 +111,7 @@ class SFTConfig(TrainCommon):
 
 
 def _check_from_sft(cfg: TrainCommon, stage: str) -> None:
-    """What a stage that trains on from the SFT model (its reference) refuses."""
+    """What a stage training on from the SFT model (its reference: TPO, GRPO) refuses."""
     if cfg.finetune == "qlora":
         raise ValueError(f"{stage}.finetune qlora is not supported (the SFT model is the reference); use lora")
     if cfg.freeze_vision is False and cfg.lr_vision == 0:

@@ -36,8 +36,13 @@ from llavida_core.io import read_json, write_json
 
 TABLE4_BACKBONES = ("llava_next", "qwen25vl", "internvl")
 ABLATIONS = {"full": None, **{f"no_{c}": c for c in COMPONENTS}}
-TRAIN_STAGES = ("sft", "pairs", "tpo", "grpo")  # train_s: TPO's sampling (pairs) is part of TPO
-OBJECTIVES = {"tpo": ("pairs", "tpo"), "grpo": ("grpo",)}  # --objectives: the stages of each RL objective
+OBJECTIVES = {"tpo": ("pairs", "tpo"), "grpo": ("grpo",)}  # the stages of each RL objective (--objectives)
+
+
+def train_stages(stage: str | None) -> tuple[str, ...]:
+    """The stages whose wall time is a model's ``train_s``: SFT, plus its objective's (TPO's sampling, pairs,
+    is part of TPO)."""
+    return ("sft", *OBJECTIVES.get(stage, ()))
 DEFAULT_LATENCY_SAMPLES = 8
 
 
@@ -276,9 +281,9 @@ def run_one(run_dir: Path, cfg: RunConfig, registry, names: list[str]) -> dict[s
     return status
 
 
-def train_seconds(run_dir: Path, stages=TRAIN_STAGES) -> tuple[float | None, dict]:
-    """Wall seconds of the training ``stages`` (sft + pairs + tpo + grpo): this command's own timings, else
-    the stages' train summaries (Trainer time only, for runs made by ``llavida train``)."""
+def train_seconds(run_dir: Path, stages) -> tuple[float | None, dict]:
+    """Wall seconds of the training ``stages`` (:func:`train_stages`): this command's own timings, else the
+    stages' train summaries (Trainer time only, for runs made by ``llavida train``)."""
     timings = read_json(run_dir / "timings.json") if (run_dir / "timings.json").is_file() else {}
     by_stage = {}
     for stage in stages:
@@ -352,14 +357,13 @@ def _coverage(out: dict) -> dict:
     return cov
 
 
-def summarize(run_dir: Path, out_dir: Path, measured: dict | None, stage: str | None,
-              train_stages=TRAIN_STAGES) -> dict:
-    """One row of the comparison: the evaluator's blocks of the scored stage and the run's costs (the wall time
-    of ``train_stages``)."""
+def summarize(run_dir: Path, out_dir: Path, measured: dict | None, stage: str | None) -> dict:
+    """One row of the comparison: the evaluator's blocks of the scored stage and the costs of its model (the
+    wall time of :func:`train_stages`)."""
     report_path = run_dir / "eval" / "report.json"
     report = read_json(report_path) if report_path.is_file() else {}
     block = report.get("stages", {}).get(stage, {}) if stage else {}
-    train_s, by_stage = train_seconds(run_dir, train_stages)
+    train_s, by_stage = train_seconds(run_dir, train_stages(stage))
     latency = (measured or {}).get("latency")
     return {"stage": stage, "stp3": block.get("stp3"), "uniad": block.get("uniad"),
             "coverage": _coverage(block) if block else None,
@@ -386,8 +390,7 @@ def objective_rows(run_dir: Path, out: Path, cfg: RunConfig, registry, name: str
         if not (run_dir / stage / "COMPLETE").is_file():
             continue
         measured = measure(run_dir, cfg, registry, stage, latency_samples, name=f"measure_{stage}.json")
-        train = ("sft", *OBJECTIVES.get(stage, ()))
-        rows[f"{name} / {STAGE_TITLES[stage]}"] = summarize(run_dir, out, measured, stage, train_stages=train)
+        rows[f"{name} / {STAGE_TITLES[stage]}"] = summarize(run_dir, out, measured, stage)
     return rows
 
 

@@ -75,11 +75,10 @@ def _intro(result: dict, what: str) -> list[str]:
     if s.get("objectives"):
         models = ("of every model of each run: SFT and, from that same SFT model, "
                   + " and ".join(STAGE_TITLES[o] for o in s["objectives"]) + " (column *stage*)")
-        train = "sft plus that objective's stages (pairs + tpo, or grpo)"
     else:
         models = ("of each run's final model: **SFT+TPO** where the TPO stage ran, else **SFT+GRPO** where GRPO "
                   "ran, else **SFT** (column *stage*)")
-        train = "the sft + pairs + tpo (+ grpo) stages"
+    train = "the stages of the row's model: sft, plus pairs + tpo or grpo"
     return [(f"Rows: {what}; same recipe (profile `{s['profile']}`, {source}, seed {s['seed']}, stages "
             f"`{','.join(s['stages'])}`). Scores on the `{s['eval_split']}` split {models}. L2 in metres, "
             "collision rate in %, both protocols (docs/metrics.md). *scored*: samples whose answer parsed / samples "

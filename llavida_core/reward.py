@@ -51,7 +51,7 @@ class L2Reward(Reward):
     name = "l2"
     horizon_indices = (1, 3, 5)
 
-    def distance(self, parsed: ParsedAnswer, gt_traj, gt_mask=None, record=None) -> float | None:
+    def distance(self, parsed: ParsedAnswer, gt_traj) -> float | None:
         if parsed.trajectory is None:
             return None
         idx = list(self.horizon_indices)

@@ -7,7 +7,7 @@ import pytest
 
 from llavida_core.answer import format_answer
 from llavida_core.errors import UserError
-from llavida_core.reward import L2Reward, Target
+from llavida_core.reward import ComposedReward, L2Reward, Target
 from llavida_core.training.data import Sample
 from llavida_core.training.pairs import (
     PAIR_FIELDS,
@@ -24,6 +24,7 @@ from llavida_core.training.pairs import (
 
 GT = np.array([[0.0, 1.0 * (i + 1)] for i in range(6)])
 MASK = np.ones((6, 2))
+L2 = ComposedReward([(L2Reward(), 1.0)])  # the paper's ranking: distance = d
 ACTIONS = [("STRAIGHT", "MAINTAIN")] * 3
 
 
@@ -39,7 +40,7 @@ def sample():
 
 
 def test_scores_are_the_papers_dk_and_unparsed_is_none():
-    d = score_samples(L2Reward(), [answer(0.5), "nonsense", answer(-2.0)], Target(GT, MASK))
+    d = score_samples(L2, [answer(0.5), "nonsense", answer(-2.0)], Target(GT, MASK))
     assert d == [pytest.approx(0.5), None, pytest.approx(2.0)]
 
 
@@ -63,7 +64,7 @@ def test_ties_resolve_deterministically_to_first_index():
 
 def test_build_pair_row_fields():
     texts = [answer(1.0), answer(0.1), "junk"]
-    d = score_samples(L2Reward(), texts, Target(GT, MASK))
+    d = score_samples(L2, texts, Target(GT, MASK))
     row, why = build_pair(sample(), texts, d, seed=4)
     assert why is None and tuple(row) == PAIR_FIELDS
     assert row["chosen"] == texts[1] and row["rejected"] == "junk" and row["rejected_d"] is None
@@ -79,7 +80,7 @@ def test_truncation_check_drops_pairs_whose_trajectory_would_be_cut():
     assert survives_truncation(answer(0.0), 90)
     assert truncate_words("a b  c", 2) == "a b"
     texts = [text, answer(3.0)]
-    row, why = build_pair(sample(), texts, score_samples(L2Reward(), texts, Target(GT, MASK)), seed=0,
+    row, why = build_pair(sample(), texts, score_samples(L2, texts, Target(GT, MASK)), seed=0,
                           max_answer_words=90)
     assert row is None and why == "truncated"
 
@@ -94,7 +95,7 @@ def test_summary_gap_over_pairs_where_both_parse(tmp_path):
 
 def test_pairs_file_round_trip_and_validation(tmp_path):
     texts = [answer(1.0), answer(0.1)]
-    row, _ = build_pair(sample(), texts, score_samples(L2Reward(), texts, Target(GT, MASK)), seed=1)
+    row, _ = build_pair(sample(), texts, score_samples(L2, texts, Target(GT, MASK)), seed=1)
     path = tmp_path / "pairs" / "pairs.jsonl"
     write_pairs(path, [row])
     assert read_pairs(path) == [row]

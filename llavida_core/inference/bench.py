@@ -205,6 +205,7 @@ def sampling(loaded, ds, *, k: int = 16, new_tokens: int = 32, repeats: int = 2,
 
     import torch
 
+    from llavida_core.backbones.encoding import model_inputs
     from llavida_core.inference.engine import (
         generate,
         model_device,
@@ -212,7 +213,6 @@ def sampling(loaded, ds, *, k: int = 16, new_tokens: int = 32, repeats: int = 2,
         stop_token_ids,
         synchronize,
     )
-    from llavida_core.training.data import model_inputs
 
     record = dataset_records(ds, 1)[0]
     (enc, _), = latency_cases(loaded, ds, [record], "full", image_size)

@@ -13,7 +13,6 @@ from typing import Any
 
 import numpy as np
 
-from llavida_core.backbones.encoding import model_inputs  # noqa: F401  (the one copy, re-exported for stages)
 from llavida_core.errors import UserError
 
 

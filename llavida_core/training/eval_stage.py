@@ -1,5 +1,6 @@
-"""The eval stage: greedy val answers of the SFT, TPO and GRPO models (those whose stage ran), the evaluator (allow-missing, so unparsed
-answers are counted, not fatal), the baselines, and ``RUN/eval/report.json`` + the markdown/PNG report."""
+"""The eval stage: greedy val answers of the SFT, TPO and GRPO models (those whose stage ran), the evaluator
+(allow-missing, so unparsed answers are counted, not fatal), the baselines, and ``RUN/eval/report.json`` + the
+markdown/PNG report."""
 
 from __future__ import annotations
 

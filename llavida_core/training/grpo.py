@@ -20,7 +20,7 @@ import numpy as np
 
 from llavida_core.answer import parse_answer
 from llavida_core.io import write_json
-from llavida_core.training.data import EncodedDataset, TokenCounter, load_images
+from llavida_core.training.data import TokenCounter, load_images
 
 
 def rollout_seed(seed: int, step: int, indices: list[int]) -> int:
@@ -112,7 +112,7 @@ def run_grpo(ctx) -> None:
     trainer_dir = work / "trainer"
     args = trl_seam.training_arguments(g, trainer_dir, seed=cfg.seed)
     trainer = trl_seam.make_trainer(
-        "grpo", model=policy.model, args=args, dataset=EncodedDataset(list(range(len(prompts))), int, cache=False),
+        "grpo", model=policy.model, args=args, dataset=list(range(len(prompts))),
         collator=_IndexCollator(), module_keys=rt.backbone.module_keys, processor=policy.processor,
         callbacks=rt.callbacks("grpo"),
         lr_parts={"lr_llm": g.lr_llm, "lr_vision": g.lr_vision, "lr_projector": g.lr_projector},

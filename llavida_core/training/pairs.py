@@ -82,11 +82,8 @@ def choose(distances: list[float | None], *, unparsed: str = "worst", min_gap: f
 
 
 def score_samples(reward, texts: list[str], target) -> list[float | None]:
-    """Each text's distance (minus the composed reward: with ``l2`` alone the paper's d); None: unscorable."""
-    from llavida_core.reward import ComposedReward
-
-    if not isinstance(reward, ComposedReward):
-        reward = ComposedReward([(reward, 1.0)])
+    """Each text's distance under a :class:`~llavida_core.reward.ComposedReward` (minus its score: with ``l2``
+    alone the paper's d); None: unscorable."""
     out = []
     for t in texts:
         d = reward.distance(parse_answer(t), target)

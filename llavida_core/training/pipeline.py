@@ -104,11 +104,12 @@ def _without_defaults(data, defaults):
 def config_digest(config: RunConfig, stage: str) -> str:
     data = _without_defaults(semantic(config.to_dict()), RunConfig().to_dict())
     part = {}
-    for key in (*STAGE_INPUTS[stage], *LATER_INPUTS.get(stage, ())):  # "a.b" picks one field of a section
+    later = LATER_INPUTS.get(stage, ())
+    for key in (*STAGE_INPUTS[stage], *later):  # "a.b" picks one field of a section
         value = data
         for name in key.split("."):
             value = value.get(name) if isinstance(value, dict) else None
-        if value is not None or key not in LATER_INPUTS.get(stage, ()):
+        if value is not None or key not in later:
             part[key] = value
     return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
 

@@ -9,7 +9,7 @@ padding and are deterministic for a seed and batch size: the RNG is re-seeded pe
 from __future__ import annotations
 
 from llavida_core.answer import DIRECT_TRIGGER
-from llavida_core.inference.sampling import _batches, _tqdm  # noqa: F401  (one copy; _tqdm used by the stages)
+from llavida_core.inference.sampling import _batches, _tqdm
 
 
 def _pad_token_id(loaded) -> int:
@@ -58,7 +58,7 @@ def _generate(loaded, encoded: list, *, max_new_tokens: int, num_return_sequence
               temperature: float = 1.0, top_p: float = 1.0) -> list[str]:
     import torch
 
-    from llavida_core.training.data import model_inputs
+    from llavida_core.backbones.encoding import model_inputs
 
     batch = model_inputs(loaded.collate(list(encoded), padding_side="left"))
     kwargs = {"max_new_tokens": max_new_tokens, "pad_token_id": _pad_token_id(loaded),

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from llavida_core.backbones.encoding import model_inputs
 from llavida_core.io import write_json, write_jsonl
 from llavida_core.training import checkpoints
 from llavida_core.training.data import (
@@ -23,7 +24,6 @@ from llavida_core.training.data import (
     Sample,
     TokenCounter,
     load_images,
-    model_inputs,
     sequence_length,
 )
 from llavida_core.training.pairs import (
@@ -111,8 +111,8 @@ def reference_logps(ref, items: list[dict], batch_size: int = 4) -> list[tuple[f
     """log π_ref(y+|x), log π_ref(y-|x) per pair, from the explicitly loaded reference model."""
     import torch
 
+    from llavida_core.inference.sampling import _tqdm
     from llavida_core.training.loss import sequence_logps
-    from llavida_core.training.sampling import _tqdm
 
     collate = PairCollator(ref, with_ref=False)
     out: list[tuple[float, float]] = []
