@@ -39,7 +39,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2, help="build processes (the aim: 2 cores)")
     args = ap.parse_args()
 
-    from llavida_core.data.builder import BuildOptions, build_dataset
+    from llavida_core.data.builder import build_dataset
+    from llavida_core.data.options import BuildOptions
     from llavida_core.data.synth import synthesize
 
     work = Path(tempfile.mkdtemp(prefix="llavida-bench-build-"))

@@ -17,13 +17,14 @@ data:
     - 63
     render: front
   options:
-    layout: schema_first
-    views: front
+    prompt:
+      layout: schema_first
+      views: front
+      answer_format: cm_fixed
+      history_format: cm_fixed
+      instruction: brief
     direct_ratio: 1.0
     max_objects: 2
-    answer_format: cm_fixed
-    history_format: cm_fixed
-    instruction: brief
 sft:
   lr_llm: 0.002
   lr_vision: 0.002

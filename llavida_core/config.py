@@ -9,11 +9,13 @@ result, so a run can be repeated from it alone.
 from __future__ import annotations
 
 import copy
+import re
 from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from llavida_core.data.options import BuildOptions
 from llavida_core.errors import UserError
 
 STAGES = ("build", "sft", "pairs", "tpo", "grpo", "eval")
@@ -41,16 +43,16 @@ class DataConfig(_Strict):
     dataroot: str | None = None  # None: build the synthetic data
     version: str = "v1.0-mini"
     synthetic: SyntheticConfig = SyntheticConfig()
-    # Passed to the dataset builder's ``BuildOptions`` (layout, views, direct_ratio, ablations, ...);
-    # validated against it when the build stage runs. Empty = the builder's (the paper's) defaults.
-    options: dict[str, Any] = {}
+    # The dataset builder's options (data/options.py: prompt.layout, prompt.views, direct_ratio, ...), checked
+    # here with the rest of the config. The defaults are the paper's.
+    options: BuildOptions = BuildOptions()
 
     @model_validator(mode="after")
     def _rendered_views(self):
         # Six-view prompts on blank cameras would train silently on nothing.
-        if self.dataroot is None and self.synthetic.render == "front" and self.options.get("views", "all") != "front":
-            raise ValueError("data.synthetic.render front draws only CAM_FRONT, but data.options.views is "
-                             f"{self.options.get('views', 'all')!r}; set views: front or render: all")
+        if self.dataroot is None and self.synthetic.render == "front" and self.options.prompt.views != "front":
+            raise ValueError("data.synthetic.render front draws only CAM_FRONT, but data.options.prompt.views is "
+                             f"{self.options.prompt.views!r}; set views: front or render: all")
         return self
 
 
@@ -259,8 +261,9 @@ PROFILES: dict[str, dict] = {
             # (seed 1 missed it); only the front camera is drawn (the others are never read).
             "version": "v1.0-trainval",
             "synthetic": {"scenes": 120, "density": 6, "image_size": [112, 63], "render": "front"},
-            "options": {"layout": "schema_first", "views": "front", "direct_ratio": 1.0, "max_objects": 2,
-                        "answer_format": "cm_fixed", "history_format": "cm_fixed", "instruction": "brief"},
+            "options": {"prompt": {"layout": "schema_first", "views": "front", "answer_format": "cm_fixed",
+                                   "history_format": "cm_fixed", "instruction": "brief"},
+                        "direct_ratio": 1.0, "max_objects": 2},
         },
         "sft": {
             "lr_llm": 2e-3, "lr_vision": 2e-3, "lr_projector": 2e-3, "lr_scheduler": "cosine",
@@ -293,7 +296,7 @@ PROFILES: dict[str, dict] = {
     "test": {
         "data": {
             "synthetic": {"scenes": 2, "density": 3, "image_size": [64, 36]},
-            "options": {"layout": "schema_first", "views": "front", "direct_ratio": 1.0},
+            "options": {"prompt": {"layout": "schema_first", "views": "front"}, "direct_ratio": 1.0},
         },
         "sft": {
             "lr_llm": 1e-3, "lr_vision": 1e-3, "lr_projector": 1e-3, "epochs": 1, "max_steps": 4,
@@ -325,6 +328,35 @@ def deep_merge(base: dict, over: dict) -> dict:
             out[key] = deep_merge(out[key], value)
         else:
             out[key] = copy.deepcopy(value)
+    return out
+
+
+_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
+def parse_sets(items, flag: str = "--set") -> dict:
+    """``["a.b=1", "c=[x, y]"]`` -> ``{"a": {"b": 1}, "c": ["x", "y"]}``: dotted keys, values read as YAML
+    (``true``, ``0.5``, ``null``, ``[1, 2]``; anything else is a string)."""
+    import yaml
+
+    out: dict = {}
+    for item in items or ():
+        key, sep, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(p.strip() for p in parts):
+            raise UserError(f"{flag} {item!r}: expected KEY=VALUE with a dotted KEY, e.g. prompt.views=front")
+        try:
+            value = yaml.safe_load(text) if text.strip() else ""
+        except yaml.YAMLError:
+            value = text
+        if isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.1 reads 1e-4 (no dot) as a string
+        node = out
+        for part in parts[:-1]:
+            node = node.setdefault(part.strip(), {})
+            if not isinstance(node, dict):
+                raise UserError(f"{flag} {item!r}: {part} was already given a value")
+        node[parts[-1].strip()] = value
     return out
 
 
@@ -385,10 +417,25 @@ def resolve(*, file: str | Path | None = None, overrides: dict | None = None,
     name = profile or overrides.get("profile") or user.get("profile") or PRESET_PROFILES.get(preset, "paper")
     if name not in PROFILES:
         raise UserError(f"unknown recipe profile {name!r}; known: {', '.join(sorted(PROFILES))}")
-    merged = deep_merge(PROFILES[name], user)
-    merged = deep_merge(merged, overrides)
+    merged = deep_merge(PROFILES[name], _nested(user))
+    merged = deep_merge(merged, _nested(overrides))
     merged["profile"] = name
     return validate(merged, str(file) if file is not None else "config")
+
+
+def _nested(layer: dict) -> dict:
+    """A layer with version 1's flat ``data.options`` prompt keys nested, so that a flat key in a user's file
+    overrides the profile's nested one instead of clashing with it."""
+    from llavida_core.data.options import nest_v1
+
+    options = (layer.get("data") or {}).get("options") if isinstance(layer.get("data"), dict) else None
+    if not isinstance(options, dict):
+        return layer
+    try:
+        nested = nest_v1(options)
+    except ValueError as err:
+        raise UserError(f"data.options: {err}") from None
+    return {**layer, "data": {**layer["data"], "options": nested}}
 
 
 def read_run_config(path) -> RunConfig:

@@ -108,7 +108,7 @@ def parse_ablations(text: str | None) -> list[str]:
 def ablation_override(name: str) -> dict:
     """The ``data.options`` override of an ablation (the dataset builder's ``Ablations`` switch)."""
     part = ABLATIONS[name]
-    return {} if part is None else {"options": {"ablations": {part: False}}}
+    return {} if part is None else {"options": {"prompt": {"ablations": {part: False}}}}
 
 
 def data_override(dataroot: str | None, version: str | None) -> dict:
@@ -480,8 +480,8 @@ def ablate(out, specs: list[RunSpec], full: RunConfig, registry, names: list[str
     rows = run_experiment(out, specs, registry, names, latency_samples=latency_samples, shared_cfg=full,
                           reuse_same_data=True)
     for spec in specs:
-        opts = spec.config.data.options.get("ablations", {})
-        rows[spec.name] = {"components": {c: bool(opts.get(c, True)) for c in COMPONENTS}, **rows[spec.name]}
+        kept = spec.config.data.options.prompt.ablations
+        rows[spec.name] = {"components": {c: getattr(kept, c) for c in COMPONENTS}, **rows[spec.name]}
     result = {"backbone": cfg.backbone, "ablations": rows, "baselines": _first_baselines(out, specs),
               "settings": settings(specs, names)}
     notes = label_side_notes(cfg, [s.name for s in specs], rows)
@@ -493,7 +493,7 @@ def ablate(out, specs: list[RunSpec], full: RunConfig, registry, names: list[str
 
 def label_side_notes(cfg: RunConfig, ablations: list[str], rows: dict | None = None) -> list[str]:
     """With direct answers only (the test and tiny profiles), no answer has reasoning or motion to drop."""
-    ratio = cfg.data.options.get("direct_ratio", 0.0)
+    ratio = cfg.data.options.direct_ratio
     twins = {n: r["same_data_as"] for n, r in (rows or {}).items() if r.get("same_data_as")}
     hit = [a for a in ablations if a in ("no_motion", "no_reasoning") and a not in twins]
     notes = []

@@ -24,15 +24,15 @@ def test_bevformer_variant_records_its_source_and_missing_samples(tmp_path):
     det.write_text(json.dumps(results))
     runner = CliRunner()
     base = ["build-dataset", "--dataroot", str(root), "--version", "v1.0-mini", "--split", "all",
-            "--perception", "bevformer", "--detections", str(det), "--no-check-images"]
+            "--perception", "bevformer", "--detections", str(det), "--set", "check_images=false"]
     out = runner.invoke(make_app(), [*base, "--output", str(tmp_path / "strict")])
     assert isinstance(out.exception, UserError) and any(t in str(out.exception) for t in missing)
-    out = runner.invoke(make_app(), [*base, "--perception-allow-missing", "--score-threshold", "0.4",
-                                     "--output", str(tmp_path / "ds")])
+    out = runner.invoke(make_app(), [*base, "--set", "perception_options.allow_missing=true",
+                                     "--set", "perception_options.score_threshold=0.4", "--output", str(tmp_path / "ds")])
     assert out.exit_code == 0, out.output
     meta = json.loads((tmp_path / "ds" / "metadata.json").read_text())
-    assert meta["options"]["perception"] == f"bevformer:{det.resolve()}"
-    details = meta["options"]["perception_details"]
+    assert meta["options"]["perception"] == meta["perception"]["source"] == f"bevformer:{det.resolve()}"
+    details = meta["perception"]["details"]
     assert details["score_threshold"] == 0.4 and details["allow_missing"] is True
     assert len(details["sha256"]) == 64
 

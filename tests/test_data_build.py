@@ -67,15 +67,18 @@ def ds(built_ds):  # noqa: F811
 
 def test_layout_metadata_and_splits(ds, built_ds):  # noqa: F811
     meta = ds.metadata
-    assert meta["schema_version"] == 1 and meta["version"] == VERSION
+    assert meta["schema_version"] == 2 and meta["version"] == VERSION
     assert sorted(p.name for p in (built_ds / "records" / "val").glob("*.jsonl")) == ["scene-0103.jsonl"]
     assert sorted(p.name for p in (built_ds / "records" / "train").glob("*.jsonl")) == ["scene-0061.jsonl",
                                                                                          "scene-0553.jsonl"]
-    o = meta["options"]
-    assert (o["layout"], o["views"], o["direct_ratio"], o["perception"], o["prompt_variant"]) == (
-        "paper", "all", 0.0, "gt", "default")
-    assert o["ablations"] == {"ego": True, "objects": True, "motion": True, "reasoning": True, "meta_action": True}
-    assert meta["thresholds"]["straight_max_deg"] == 5.0 and meta["thresholds"]["turn_min_deg"] == 20.0
+    o = meta["options"]  # BuildOptions.model_dump: every option, the prompt's nested
+    assert (o["prompt"]["layout"], o["prompt"]["views"], o["direct_ratio"], o["perception"],
+            o["prompt"]["variant"]) == ("paper", "all", 0.0, "gt", "default")
+    assert o["prompt"]["ablations"] == {"ego": True, "objects": True, "motion": True, "reasoning": True,
+                                        "meta_action": True}
+    assert o["thresholds"]["straight_max_deg"] == 5.0 and o["thresholds"]["turn_min_deg"] == 20.0
+    assert meta["perception"] == {"source": "gt", "details": None}
+    assert ds.options.model_dump(mode="json") == o
     assert meta["splits"] == {"train": len(ds.records("train")), "val": len(ds.records("val"))}
     # val keeps every keyframe (the evaluation set); train drops those with a cut future
     assert meta["splits"]["val"] == 40 and meta["counts"]["train"]["dropped_incomplete"] == 12
@@ -182,13 +185,14 @@ def test_scripted_acceleration(ds, tables):
 
 
 def test_lane_change_extension(synth_root, tables, tmp_path):  # noqa: F811
-    from llavida_core.data.builder import BuildOptions, build_dataset
+    from llavida_core.data.builder import build_dataset
     from llavida_core.data.meta_actions import MetaActionConfig
+    from llavida_core.data.options import BuildOptions
 
     opts = BuildOptions(thresholds=MetaActionConfig(change_lane=True))
     build_dataset(synth_root, VERSION, tmp_path / "DS", split="val", options=opts, progress=False)
     ds = load_dataset(tmp_path / "DS")
-    assert ds.metadata["thresholds"]["change_lane"] is True
+    assert ds.options.thresholds.change_lane is True
     info = tables.scripts["scenes"]["scene-0103"]
     phase = next(p for p in info["phases"] if p["manoeuvre"] == "lane_change_right")
     labels = {lat for r in ds.records("val") for a, b, lat, _, m in _windows(r, info["first_timestamp"], True)
@@ -235,7 +239,7 @@ def test_records_cameras_conversation(ds, synth_root):  # noqa: F811
     np.testing.assert_allclose(parsed.trajectory, rec["ego_future"], atol=0.005 + 1e-9)
     assert [list(a) for a in parsed.meta_actions] == rec["meta_actions"]
     # the stored pieces re-render the same conversation
-    assert conversation(rec, ds.prompt_options()) == rec["conversations"]
+    assert conversation(rec, ds.options.prompt) == rec["conversations"]
     assert rec["reasoning"]["template"] is True and rec["reasoning"]["prediction"]
 
 
@@ -333,19 +337,20 @@ def test_rebuild_is_byte_identical_and_resumable(synth_root, built_ds, tmp_path)
     assert summary["scenes_skipped"] == 2
     assert files(other) == ref
     # other options into the same folder: refused without --overwrite
-    from llavida_core.data.builder import BuildOptions
+    from llavida_core.data.options import BuildOptions
     from llavida_core.errors import UserError
 
     with pytest.raises(UserError, match="--overwrite"):
-        build_dataset(synth_root, VERSION, other, options=BuildOptions(views="front"), progress=False)
-    build_dataset(synth_root, VERSION, other, options=BuildOptions(views="front"), overwrite=True, progress=False)
-    assert load_dataset(other).metadata["options"]["views"] == "front"
+        build_dataset(synth_root, VERSION, other, options=BuildOptions(prompt={"views": "front"}), progress=False)
+    build_dataset(synth_root, VERSION, other, options=BuildOptions(prompt={"views": "front"}), overwrite=True, progress=False)
+    assert load_dataset(other).options.prompt.views == "front"
 
 
 def test_direct_ratio_schema_first_front(synth_root, tmp_path):  # noqa: F811
-    from llavida_core.data.builder import BuildOptions, build_dataset, is_direct
+    from llavida_core.data.builder import build_dataset, is_direct
+    from llavida_core.data.options import BuildOptions
 
-    opts = BuildOptions(direct_ratio=0.5, seed=3, layout="schema_first", views="front")
+    opts = BuildOptions(direct_ratio=0.5, seed=3, prompt={"layout": "schema_first", "views": "front"})
     build_dataset(synth_root, VERSION, tmp_path / "DS", split="val", options=opts, progress=False)
     ds = load_dataset(tmp_path / "DS")
     assert ds.splits == ["val"]
@@ -367,16 +372,16 @@ def test_compact_answers_and_cm_step_history_from_the_cli(synth_root, tmp_path):
     from llavida_core.prompts import history_cm_steps
 
     code = run_cli(["build-dataset", "--dataroot", str(synth_root), "--version", VERSION, "--output",
-                    str(tmp_path / "DS"), "--split", "val", "--layout", "schema_first", "--views", "front",
-                    "--direct-ratio", "1", "--answer-format", "compact", "--history-format", "cm_steps",
-                    "--instruction", "brief"])
+                    str(tmp_path / "DS"), "--split", "val", "--set", "prompt.layout=schema_first",
+                    "--set", "prompt.views=front", "--set", "direct_ratio=1", "--set", "prompt.answer_format=compact",
+                    "--set", "prompt.history_format=cm_steps", "--set", "prompt.instruction=brief"])
     assert code == 0
     ds = load_dataset(tmp_path / "DS")
-    assert ds.metadata["options"]["history_format"] == "cm_steps" and ds.metadata["options"]["instruction"] == "brief"
-    assert ds.prompt_options().history_format == "cm_steps" and ds.prompt_options().answer_format == "compact"
-    assert ds.prompt_options().instruction == "brief"
+    assert ds.metadata["options"]["prompt"]["history_format"] == "cm_steps" and ds.options.direct_ratio == 1.0
+    assert ds.options.prompt.history_format == "cm_steps" and ds.options.prompt.answer_format == "compact"
+    assert ds.options.prompt.instruction == "brief"
     assert {r["conversations"][0]["content"][0]["text"] for r in ds.records("val")} == \
-        {constant_prefix(ds.prompt_options())}  # re-rendered from the metadata: the same constant text
+        {constant_prefix(ds.options.prompt)}  # re-rendered from the metadata: the same constant text
     for r in ds.records("val"):
         text = r["conversations"][0]["content"][-1]["text"]
         steps = history_cm_steps(r["ego_history"], r["ego_history_mask"])
@@ -387,19 +392,21 @@ def test_compact_answers_and_cm_step_history_from_the_cli(synth_root, tmp_path):
 
 def test_system_layout_from_the_cli_keeps_the_constant_text_ahead_of_the_images(synth_root, tmp_path):  # noqa: F811
     from llavida_core.plugins import load_registry
-    from llavida_core.training.data import DatasetDir, load_samples
+    from llavida_core.training.data import load_samples
 
+    opts = tmp_path / "options.yaml"
+    opts.write_text("prompt:\n  layout: system\n  views: front\n")
     code = run_cli(["build-dataset", "--dataroot", str(synth_root), "--version", VERSION, "--output",
-                    str(tmp_path / "DS"), "--split", "val", "--layout", "system", "--views", "front"])
+                    str(tmp_path / "DS"), "--split", "val", "--options", str(opts)])
     assert code == 0
     ds = load_dataset(tmp_path / "DS")
-    head = constant_prefix(ds.prompt_options())
-    assert ds.prompt_options().layout == "system"
+    head = constant_prefix(ds.options.prompt)
+    assert ds.options.prompt.layout == "system"
     for r in ds.records("val"):
         assert [m["role"] for m in r["conversations"]] == ["system", "user", "assistant"]
         assert r["conversations"][0]["content"][0]["text"] == head
     # LLaVA-NeXT renders a turn's images before its text: the system turn still comes first
     loaded = load_registry().backbone("llava_next").preset("test")
-    sample = load_samples(DatasetDir(tmp_path / "DS"), "val", limit=1)[0]
+    sample = load_samples(load_dataset(tmp_path / "DS"), "val", limit=1)[0]
     text = loaded.processor.apply_chat_template(sample.messages, tokenize=False, add_generation_prompt=True)
     assert text.index(head) < text.index("<image>") and sample.answer

@@ -49,8 +49,8 @@ def test_missing_image(capsys, root_copy, tmp_path):
     (root_copy / victim).unlink()
     code, err = _build(capsys, root_copy, tmp_path / "DS")
     assert code == 2 and victim in _one_line(err)
-    # --no-check-images builds anyway
-    code, _ = _build(capsys, root_copy, tmp_path / "DS2", "--no-check-images")
+    # check_images=false builds anyway
+    code, _ = _build(capsys, root_copy, tmp_path / "DS2", "--set", "check_images=false")
     assert code == 0
 
 
@@ -69,21 +69,47 @@ def test_missing_map_mask(capsys, root_copy, tmp_path):
 
 
 def test_bad_options(capsys, synth_root, tmp_path):  # noqa: F811
-    code, err = _build(capsys, synth_root, tmp_path / "DS", "--layout", "fancy")
-    assert code == 2 and "layout" in _one_line(err)
-    code, err = _build(capsys, synth_root, tmp_path / "DS", "--direct-ratio", "1.5")
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--set", "prompt.layout=fancy")
+    assert code == 2 and "prompt.layout" in _one_line(err)
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--set", "prompt.veiws=front")
+    assert code == 2 and "prompt.veiws: unknown build option" in _one_line(err)
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--set", "direct_ratio=1.5")
     assert code == 2 and "direct_ratio" in _one_line(err)
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--set", "l0=.inf")
+    assert code == 2 and "l0" in _one_line(err)
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--set", "views")
+    assert code == 2 and "KEY=VALUE" in _one_line(err)
     bad = tmp_path / "t.yaml"
-    bad.write_text("straight_deg: 3\n")
-    code, err = _build(capsys, synth_root, tmp_path / "DS", "--thresholds", str(bad))
-    assert code == 2 and "straight_deg" in _one_line(err)
+    bad.write_text("thresholds:\n  straight_deg: 3\n")
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--options", str(bad))
+    assert code == 2 and "thresholds.straight_deg" in _one_line(err)
+    bad.write_text("- a list\n")
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--options", str(bad))
+    assert code == 2 and str(bad) in _one_line(err) and "mapping" in err
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--options", str(tmp_path / "none.yaml"))
+    assert code == 2 and "none.yaml" in _one_line(err)
     code, err = _build(capsys, synth_root, tmp_path / "DS", "--perception", "nosuch")
     assert code == 2 and "nosuch" in _one_line(err)
+    assert not (tmp_path / "DS").exists()
+
+
+def test_options_file_and_set_compose(synth_root, tmp_path):  # noqa: F811
+    from llavida_core.data.dataset import load_dataset
+
+    opts = tmp_path / "o.yaml"
+    opts.write_text("prompt:\n  layout: schema_first\n  views: all\ndirect_ratio: 0.5\n")
+    code = run_cli(["build-dataset", "--dataroot", str(synth_root), "--version", "v1.0-mini", "--split", "val",
+                    "--output", str(tmp_path / "DS"), "--options", str(opts), "--set", "prompt.views=front",
+                    "--set", "prompt.ablations.ego=false"])
+    assert code == 0
+    got = load_dataset(tmp_path / "DS").options  # --set over the file, the file over the defaults
+    assert (got.prompt.layout, got.prompt.views, got.direct_ratio, got.prompt.ablations.ego) == (
+        "schema_first", "front", 0.5, False)
 
 
 def test_openai_without_key(capsys, synth_root, tmp_path, monkeypatch):  # noqa: F811
     monkeypatch.delenv("OPENAI_API_KEY", raising=False)
-    code, err = _build(capsys, synth_root, tmp_path / "DS", "--annotator", "openai")
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--set", "annotator=openai")
     assert code == 2 and "OPENAI_API_KEY" in _one_line(err)
 
 
@@ -94,10 +120,10 @@ def test_export_errors(capsys, tmp_path):
     assert code == 2 and "metadata.json" in _one_line(capsys.readouterr().err.strip())
 
 
-@pytest.mark.parametrize("flag,value", [("--history-format", "metres"), ("--answer-format", "short")])
-def test_bad_prompt_format_option(capsys, synth_root, tmp_path, flag, value):  # noqa: F811
-    code, err = _build(capsys, synth_root, tmp_path / "DS", flag, value)
-    assert code == 2 and flag.strip("-").replace("-", "_") in _one_line(err)
+@pytest.mark.parametrize("key,value", [("history_format", "metres"), ("answer_format", "short")])
+def test_bad_prompt_format_option(capsys, synth_root, tmp_path, key, value):  # noqa: F811
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--set", f"prompt.{key}={value}")
+    assert code == 2 and f"prompt.{key}" in _one_line(err)
     assert not (tmp_path / "DS").exists()
 
 

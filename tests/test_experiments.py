@@ -181,7 +181,7 @@ def test_ablate_runs_each_ablation_on_its_own_dataset(ablated):
     assert (ablated / "runs" / "no_ego" / "synthetic").is_symlink()
     assert not (ablated / "runs" / "no_ego" / "dataset").is_symlink()
     meta = json.loads((ablated / "runs" / "no_ego" / "dataset" / "metadata.json").read_text())
-    assert meta["options"]["ablations"]["ego"] is False
+    assert meta["options"]["prompt"]["ablations"]["ego"] is False
     assert "state information of the ego-vehicle" in _user_text(ablated / "runs" / "full" / "dataset")
     assert "state information of the ego-vehicle" not in _user_text(ablated / "runs" / "no_ego" / "dataset")
     for name in ("full", "no_ego"):
@@ -261,13 +261,13 @@ def test_ablation_table_marks_the_removed_component():
 
 
 def test_every_ablation_maps_onto_one_builder_switch():
-    from llavida_core.data.builder import BuildOptions
+    from llavida_core.data.options import BuildOptions
 
     assert parse_ablations(None) == list(ABLATIONS) == ["full", "no_ego", "no_objects", "no_motion", "no_reasoning",
                                                         "no_meta_action"]
     assert parse_ablations("no_ego,full") == ["full", "no_ego"]
     for name in ABLATIONS:
-        ab = BuildOptions(**ablation_override(name).get("options", {})).ablations
+        ab = BuildOptions(**ablation_override(name).get("options", {})).prompt.ablations
         off = [c for c in COMPONENTS if not getattr(ab, c)]
         assert off == ([] if name == "full" else [name[3:]])
     assert parse_models(["qwen25vl=/a,internvl=/b", "llava_next=/c"]) == {"qwen25vl": "/a", "internvl": "/b",

@@ -149,7 +149,7 @@ def test_a_second_writer_of_a_run_or_dataset_directory_is_refused(tmp_path, caps
 
 def test_front_only_rendering_needs_front_view_prompts(tmp_path, capsys):
     config = tmp_path / "run.yaml"
-    config.write_text("data:\n  synthetic:\n    render: front\n  options:\n    views: all\n")
+    config.write_text("data:\n  synthetic:\n    render: front\n  options:\n    prompt:\n      views: all\n")
     code, err = _train(["--config", str(config), "--output", str(tmp_path / "run")], capsys)
     assert code == 2 and "render front draws only CAM_FRONT" in err
 

@@ -14,12 +14,13 @@ _MEMO: dict = {}
 def ds(tmp_path_factory):
     """A schema_first, six-view synthetic dataset with small images (two scenes)."""
     if "ds" not in _MEMO:
-        from llavida_core.data.builder import BuildOptions, build_dataset
+        from llavida_core.data.builder import build_dataset
+        from llavida_core.data.options import BuildOptions
         from llavida_core.data.synth import synthesize
 
         tmp = tmp_path_factory.mktemp("predict")
         synthesize(tmp / "nus", scenes=2, seed=0, image_size=(160, 90))
-        build_dataset(tmp / "nus", "v1.0-mini", tmp / "DS", options=BuildOptions(layout="schema_first"),
+        build_dataset(tmp / "nus", "v1.0-mini", tmp / "DS", options=BuildOptions(prompt={"layout": "schema_first"}),
                       progress=False)
         _MEMO["ds"] = tmp / "DS"
     return _MEMO["ds"]
@@ -34,12 +35,13 @@ def tokens(ds, n=2) -> list[str]:
 @pytest.fixture(scope="module")
 def system_ds(tmp_path_factory):
     """The same scenes with the ``system`` layout and the front view."""
-    from llavida_core.data.builder import BuildOptions, build_dataset
+    from llavida_core.data.builder import build_dataset
+    from llavida_core.data.options import BuildOptions
     from llavida_core.data.synth import synthesize
 
     tmp = tmp_path_factory.mktemp("predict-system")
     synthesize(tmp / "nus", scenes=2, seed=0, image_size=(160, 90))
-    build_dataset(tmp / "nus", "v1.0-mini", tmp / "DS", options=BuildOptions(layout="system", views="front"),
+    build_dataset(tmp / "nus", "v1.0-mini", tmp / "DS", options=BuildOptions(prompt={"layout": "system", "views": "front"}),
                   progress=False)
     return tmp / "DS"
 
@@ -134,18 +136,31 @@ def test_missing_dataset_exits_2(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("key,trained,data", [
+    ("layout", "system", "paper"),
+    ("views", "front", "all"),
+    ("variant", "paper_verbatim", "default"),
+    ("ablations", {"ego": False}, {}),
     ("history_format", "cm_steps", "waypoints"),
     ("instruction", "brief", "paper"),
     ("object_history", True, False),
     ("answer_format", "compact", "canonical"),
 ])
 def test_every_prompt_option_a_model_saw_must_match(tmp_path, key, trained, data):
+    from llavida_core.data.options import MATCHED, BuildOptions
     from llavida_core.errors import UserError
     from llavida_core.io import write_json
     from llavida_core.training.checkpoints import check_options
 
+    assert key in MATCHED
+    saw = BuildOptions(prompt={key: trained}, direct_ratio=1.0)
     write_json(tmp_path / "llavida_training.json", {"backbone": "qwen25vl", "stage": "sft",
-                                                    "data_options": {"layout": "schema_first", key: trained}})
-    check_options(tmp_path, {"layout": "schema_first", key: trained})
-    with pytest.raises(UserError, match=f"{key}="):
-        check_options(tmp_path, {"layout": "schema_first", key: data})
+                                                    "data_options": saw.model_dump(mode="json")})
+    check_options(tmp_path, saw.model_copy(update={"direct_ratio": 0.0, "max_objects": 3}))  # not prompt options
+    with pytest.raises(UserError, match=f"prompt.{key}="):
+        check_options(tmp_path, BuildOptions(prompt={key: data}))
+    # a version-1 record: the prompt options flat, variant spelled prompt_variant
+    flat = {"prompt_variant" if key == "variant" else key: trained, "perception": "gt", "perception_details": None}
+    write_json(tmp_path / "llavida_training.json", {"backbone": "qwen25vl", "stage": "sft", "data_options": flat})
+    check_options(tmp_path, saw)
+    with pytest.raises(UserError, match=f"prompt.{key}="):
+        check_options(tmp_path, BuildOptions(prompt={key: data}))

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from llavida_core.cli import main
+from llavida_core.data.options import BuildOptions
 from llavida_core.errors import UserError
 from llavida_core.plugins import load_registry
 from llavida_core.training.checkpoints import save_model
@@ -45,7 +46,7 @@ def saved(tmp_path_factory):
     for name in BACKBONES:
         loaded = load_registry().backbone(name).preset("test")
         directory = root / name
-        save_model(loaded, directory, backbone=name, data_options={}, stage="sft")
+        save_model(loaded, directory, backbone=name, data_options=BuildOptions(), stage="sft")
         save_file({k: v.contiguous() for k, v in loaded.model.state_dict().items()}, str(root / f"{name}.safetensors"))
         out[name] = directory
     return out
@@ -87,7 +88,7 @@ def test_save_dtype_casts_the_saved_weights_only(tmp_path):
     from safetensors import safe_open
 
     loaded = load_registry().backbone("qwen25vl").preset("test")
-    save_model(loaded, tmp_path / "m", backbone="qwen25vl", data_options={}, stage="sft", dtype="bfloat16")
+    save_model(loaded, tmp_path / "m", backbone="qwen25vl", data_options=BuildOptions(), stage="sft", dtype="bfloat16")
     with safe_open(str(tmp_path / "m" / "model.safetensors"), "pt") as f:
         assert {f.get_tensor(k).dtype for k in f.keys()} == {torch.bfloat16}
     assert json.loads((tmp_path / "m" / "config.json").read_text())["dtype"] == "bfloat16"

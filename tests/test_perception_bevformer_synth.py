@@ -151,7 +151,8 @@ def test_perception_check_on_a_dataroot(world, tmp_path, capsys):
 
 
 def test_build_dataset_with_bevformer_perception(world, tmp_path):
-    from llavida_core.data.builder import BuildOptions, build_dataset
+    from llavida_core.data.builder import build_dataset
+    from llavida_core.data.options import BuildOptions
     from llavida_core.io import read_json
 
     val = _val_tokens(world)

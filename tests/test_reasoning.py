@@ -199,8 +199,9 @@ def test_rate_limit_spaces_requests(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("policy", ["drop", "direct", "keep"])
 def test_build_with_openai_annotator(synth_root, tmp_path, monkeypatch, policy):  # noqa: F811
-    from llavida_core.data.builder import BuildOptions, build_dataset
+    from llavida_core.data.builder import build_dataset
     from llavida_core.data.dataset import load_dataset
+    from llavida_core.data.options import BuildOptions
 
     monkeypatch.setenv("OPENAI_API_KEY", KEY)
     with FakeServer() as server:
@@ -210,7 +211,7 @@ def test_build_with_openai_annotator(synth_root, tmp_path, monkeypatch, policy):
         assert summary["annotator_requests"] == n_requests > 0
         ds = load_dataset(tmp_path / "DS")
         meta = ds.metadata["annotator"]
-        assert meta["name"] == "openai" and meta["on_rejected"] == policy
+        assert meta["name"] == "openai" and ds.options.on_rejected == policy
         for split in ("train", "val"):
             recs = ds.records(split)
             stats = meta["splits"][split]

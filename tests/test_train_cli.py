@@ -73,7 +73,7 @@ def test_outputs_of_a_full_run(run_dir):
     selection = json.loads((run_dir / "sft" / "selection.json").read_text())
     assert selection["criterion"] == "val_l2" and len(selection["candidates"]) == 2
     trained = json.loads((run_dir / "sft" / "model" / "llavida_training.json").read_text())
-    assert trained["data_options"]["layout"] == "schema_first"
+    assert trained["data_options"]["prompt"]["layout"] == "schema_first"
     assert "## Figures" in (run_dir / "eval" / "report.md").read_text() or \
         "constant-velocity" in (run_dir / "eval" / "report.md").read_text()
     # the verdict: unparsed answers scored as standing still, so it covers every evaluated sample
@@ -158,11 +158,12 @@ def _hand_made_pairs(dest: Path, n: int = 4) -> None:
     import numpy as np
 
     from llavida_core.answer import format_answer, parse_answer
-    from llavida_core.training.data import DatasetDir, load_samples
+    from llavida_core.data.dataset import load_dataset
+    from llavida_core.training.data import load_samples
     from llavida_core.training.pairs import write_pairs
 
     rows = []
-    for s in load_samples(DatasetDir(dest / "dataset"), "train")[:n]:
+    for s in load_samples(load_dataset(dest / "dataset"), "train")[:n]:
         gt = parse_answer(s.answer)
         rows.append({"sample_token": s.token, "prompt": s.messages, "images": s.image_paths, "chosen": s.answer,
                      "rejected": format_answer(gt.trajectory + np.array([3.0, 0.0]), gt.meta_actions, direct=True),
@@ -247,9 +248,9 @@ def test_eval_perception_bevformer_builds_an_evaluation_variant(run_dir, tmp_pat
     report = json.loads((out / "eval" / "report.json").read_text())
     assert report["perception"] == f"bevformer:{det.resolve()}"
     meta = json.loads((out / "dataset" / "perception_eval" / "metadata.json").read_text())
-    assert meta["options"]["perception"] == report["perception"]
+    assert meta["perception"]["source"] == report["perception"]
     train_meta = json.loads((out / "dataset" / "metadata.json").read_text())
-    assert train_meta["options"]["perception"] == "gt"  # training stays on gt
+    assert train_meta["perception"]["source"] == "gt"  # training stays on gt
     code, err = _exit_code(["train", "--backbone", "qwen25vl", "--preset", "test", "--output", str(tmp_path / "x"),
                             "--detections", str(det)], capsys)
     assert code == 2 and "--eval-perception" in err

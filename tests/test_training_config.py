@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from llavida_core.config import PROFILES, RunConfig, dump_yaml, read_run_config, resolve
+from llavida_core.config import PROFILES, RunConfig, dump_yaml, parse_sets, read_run_config, resolve
 from llavida_core.errors import UserError
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -37,8 +37,40 @@ def test_layers_merge_in_order(tmp_path):
     c = resolve(file=f, overrides={"backbone": "qwen25vl", "preset": "tiny", "seed": 9})
     assert c.sft.lr_llm == 1e-4  # file over profile
     assert c.sft.max_steps == PROFILES["demo"]["sft"]["max_steps"]  # profile kept where the file is silent
-    assert c.data.options["max_objects"] == 5 and c.data.options["layout"] == "schema_first"
+    assert c.data.options.max_objects == 5 and c.data.options.prompt.layout == "schema_first"
     assert c.seed == 9  # flags over the file
+
+
+def test_flat_version_1_options_in_a_file_override_the_profiles_nested_ones(tmp_path):
+    f = tmp_path / "run.yaml"
+    f.write_text(yaml.safe_dump({"data": {"options": {"views": "all", "prompt_variant": "paper_verbatim"},
+                                          "synthetic": {"render": "all"}}}))
+    c = resolve(file=f, overrides={"backbone": "qwen25vl", "preset": "tiny"})
+    assert c.data.options.prompt.views == "all" and c.data.options.prompt.variant == "paper_verbatim"
+    assert c.data.options.prompt.layout == "schema_first"  # the profile's, where the file is silent
+    f.write_text(yaml.safe_dump({"data": {"options": {"views": "all", "prompt": {"views": "front"}}}}))
+    with pytest.raises(UserError, match="views is given flat and under prompt"):
+        resolve(file=f, overrides={"preset": "tiny"})
+
+
+def test_a_typo_in_the_data_options_is_refused_with_the_config(tmp_path):
+    # before: data.options was an untyped dict checked when the build stage started, after config.yaml
+    with pytest.raises(UserError, match=r"data\.options\.prompt\.veiws"):
+        resolve(overrides={"preset": "test", "data": {"options": {"prompt": {"veiws": "front"}}}})
+    with pytest.raises(UserError, match=r"data\.options\.l0"):
+        resolve(overrides={"preset": "test", "data": {"options": {"l0": float("inf")}}})
+
+
+def test_set_parses_dotted_keys_and_yaml_values():
+    assert parse_sets(["data.options.prompt.views=front", "data.options.max_objects=null", "sft.lr_llm=1e-4",
+                       "eval.baselines=[constant-velocity]", "data.version=v1.0-mini"]) == {
+        "data": {"options": {"prompt": {"views": "front"}, "max_objects": None}, "version": "v1.0-mini"},
+        "sft": {"lr_llm": 1e-4}, "eval": {"baselines": ["constant-velocity"]}}
+    for bad in ("views", "=front", "a..b=1"):
+        with pytest.raises(UserError, match="KEY=VALUE"):
+            parse_sets([bad])
+    with pytest.raises(UserError, match="already given"):
+        parse_sets(["a=1", "a.b=2"])
 
 
 def test_model_path_uses_the_paper_profile():

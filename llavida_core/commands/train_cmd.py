@@ -40,10 +40,12 @@ def register(app: typer.Typer) -> None:
                                         help="Detection-submission JSON for --eval-perception bevformer."),
         report_to: str = typer.Option(None, "--report-to", help="Loggers of SFT, TPO and GRPO, comma-"
                                       "separated: tensorboard, wandb, mlflow, ... or none (sets <stage>.report_to)."),
+        sets: list[str] = typer.Option(None, "--set", help="KEY=VALUE over the resolved config (dotted key, YAML "  # noqa: B008
+                                       "value; repeatable), e.g. --set data.options.prompt.views=front."),
     ):
         """Run the LLaViDA recipe: dataset, SFT, TPO pairs, TPO (or GRPO), evaluation with baselines."""
         from llavida_core.cli import get_registry
-        from llavida_core.config import resolve
+        from llavida_core.config import deep_merge, parse_sets, resolve
         from llavida_core.reward import compose
         from llavida_core.training.pipeline import parse_stages
         from llavida_core.training.stages import (
@@ -78,6 +80,7 @@ def register(app: typer.Typer) -> None:
             overrides["sft"] = {"report_to": loggers}
             overrides["tpo"] = {"report_to": loggers}
             overrides["grpo"] = {"report_to": loggers}
+        overrides = deep_merge({k: v for k, v in overrides.items() if v is not None}, parse_sets(sets))
         cfg = resolve(file=config, overrides=overrides, profile=profile)
         check_reporters(cfg)
         check_finetune(cfg)

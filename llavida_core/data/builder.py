@@ -16,77 +16,32 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
 from llavida_core.data import occupancy as occ
 from llavida_core.data.ego import CanPoses, ego_future, ego_history, mission_goal
-from llavida_core.data.meta_actions import MetaActionConfig, meta_actions
+from llavida_core.data.meta_actions import meta_actions
 from llavida_core.data.npz import save_arrays, write_npz
 from llavida_core.data.nuscenes_reader import CAMERAS, NuScenesReader, SceneData
 from llavida_core.data.objects import _r, object_record, occupancy_boxes
+from llavida_core.data.options import BuildOptions
 from llavida_core.data.reasoning import (
     Annotator,
     AnnotatorInput,
     AnnotatorStats,
     OpenAIAnnotator,
-    OpenAIOptions,
     TemplateAnnotator,
 )
 from llavida_core.errors import UserError
 from llavida_core.geometry import yaw_from_quat
 from llavida_core.io import read_json, write_json, write_jsonl
-from llavida_core.perception import DEFAULT_KAPPA_S, DEFAULT_L0_M, select_key_objects, selection_radius
-from llavida_core.prompts import (
-    Ablations,
-    AnswerFormat,
-    HistoryFormat,
-    PromptOptions,
-    conversation,
-    ego_text,
-    prediction_text,
-)
+from llavida_core.perception import select_key_objects, selection_radius
+from llavida_core.prompts import conversation, ego_text, prediction_text
 
-SCHEMA_VERSION = 1
+# 2: the options nested (data/options.py) and written with model_dump; 1 is still read (data/dataset.py).
+SCHEMA_VERSION = 2
 SPLITS = ("train", "val")
-
-
-class BuildOptions(BaseModel):
-    """Every option of a build; all of it is recorded in DS/metadata.json."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    layout: Literal["paper", "schema_first", "system"] = "paper"
-    views: Literal["all", "front"] = "all"
-    direct_ratio: float = Field(0.0, ge=0.0, le=1.0)  # share of direct-output samples
-    seed: int = 0  # of the per-sample direct choice
-    ablations: Ablations = Ablations()
-    prompt_variant: Literal["default", "paper_verbatim"] = "default"
-    object_history: bool = False  # 2 s object histories in the perception string
-    answer_format: AnswerFormat = "canonical"  # compact / cm_fixed: opt-in one-line answers
-    history_format: HistoryFormat = "waypoints"  # cm_steps / cm_fixed: opt-in ego history forms
-    instruction: Literal["paper", "brief"] = "paper"  # brief: opt-in short task text
-    perception: str = "gt"
-    perception_options: dict[str, Any] = {}  # passed to the provider's configure(), e.g. score_threshold
-    l0: float = DEFAULT_L0_M
-    kappa: float = DEFAULT_KAPPA_S
-    max_objects: int | None = None
-    all_categories: bool = False  # objects of every category, not only the ten detection classes
-    thresholds: MetaActionConfig = MetaActionConfig()
-    mission_threshold_m: float = 2.0
-    annotator: Literal["template", "openai"] = "template"
-    openai: OpenAIOptions = OpenAIOptions()
-    on_rejected: Literal["drop", "direct", "keep"] = "drop"
-    drop_incomplete_train: bool = True  # train keeps only keyframes with the full 3 s future
-    check_images: bool = True
-
-    def prompt_options(self) -> PromptOptions:
-        return PromptOptions(layout=self.layout, views=self.views, variant=self.prompt_variant,
-                             ablations=self.ablations, object_history=self.object_history,
-                             answer_format=self.answer_format, history_format=self.history_format,
-                             instruction=self.instruction)
 
 
 def is_direct(sample_token: str, seed: int, ratio: float) -> bool:
@@ -291,7 +246,7 @@ def _render_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions
                     records: list[dict], stats: SplitStats) -> list[dict]:
     """Reasoning (validated against the meta-actions) and the rendered conversation of each record; a rejected
     reasoning is handled by ``on_rejected``."""
-    prompt_opts = options.prompt_options()
+    prompt_opts = options.prompt
     out = []
     for rec in records:
         inp = AnnotatorInput(
@@ -299,7 +254,7 @@ def _render_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions
             meta_actions=rec["meta_actions"], meta_actions_cumulative=rec["meta_actions_cumulative"],
             images={v: str(reader.dataroot / rec["cameras"][v]["path"]) for v in CAMERAS},
             scene_description=sd.description, location=sd.location, selection_radius_m=rec["key_object_radius_m"],
-            x_right_positive=options.prompt_variant != "paper_verbatim")
+            x_right_positive=options.prompt.variant != "paper_verbatim")
         reasoning = annotator.annotate(inp)
         direct = is_direct(rec["sample_token"], options.seed, options.direct_ratio)
         if not reasoning.accepted:
@@ -350,7 +305,7 @@ class _Job:
 
     reader: NuScenesReader
     options: BuildOptions
-    provider: Any
+    provider: object
     annotator: Annotator
     output: Path
 
@@ -420,6 +375,7 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
     splits = reader.scene_splits()
     timer.add("table_load", t0)
     _prepare_output(output, _fingerprint(reader.dataroot, version, split, options), overwrite)
+    recorded = options
     if options.annotator == "openai" and workers > 1:  # the rate limit is per process: share it out
         options = options.model_copy(update={"openai": options.openai.model_copy(
             update={"requests_per_minute": options.openai.requests_per_minute / workers})})
@@ -439,7 +395,7 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
     for sp in selected:
         files = [output / ".cache" / "scenes" / sp / f"{s['name']}.npz" for s in splits[sp]]
         _assemble_gt(output / "gt" / f"{sp}.npz", files)
-    metadata = _metadata(reader, version, options, provider, annotator, selected, split_stats, annot_stats)
+    metadata = _metadata(reader, version, recorded, provider, annotator, selected, split_stats, annot_stats)
     write_json(output / "metadata.json", metadata)
     timer.add("writing", t1)
     # requests and cache hits of this run only (a resumed scene cost nothing now)
@@ -493,23 +449,14 @@ def _collect_stats(output: Path, selected: list[str], work: list, todo: list):
 
 def _metadata(reader, version: str, options: BuildOptions, provider, annotator, selected, split_stats,
               annot_stats) -> dict:
-    """The dataset's ``metadata.json``."""
+    """The dataset's ``metadata.json``: the options as given (``model_dump``), what perception resolved them to."""
     return {
         "schema_version": SCHEMA_VERSION, "dataroot": str(reader.dataroot), "version": version,
         "splits": {sp: split_stats[sp].records for sp in selected},
-        "options": {"layout": options.layout, "views": options.views, "direct_ratio": options.direct_ratio,
-                    "seed": options.seed, "ablations": options.ablations.model_dump(),
-                    "prompt_variant": options.prompt_variant, "object_history": options.object_history,
-                    "answer_format": options.answer_format, "history_format": options.history_format,
-                    "instruction": options.instruction,
-                    "perception": getattr(provider, "source", None) or options.perception,
-                    "perception_details": provider.describe() if hasattr(provider, "describe") else None,
-                    "l0": options.l0, "kappa": options.kappa,
-                    "max_objects": options.max_objects, "all_categories": options.all_categories,
-                    "mission_threshold_m": options.mission_threshold_m,
-                    "drop_incomplete_train": options.drop_incomplete_train, "check_images": options.check_images},
-        "thresholds": options.thresholds.model_dump(),
-        "annotator": {**annotator.describe(), "on_rejected": options.on_rejected,
+        "options": options.model_dump(mode="json"),
+        "perception": {"source": getattr(provider, "source", None) or options.perception,
+                       "details": provider.describe() if hasattr(provider, "describe") else None},
+        "annotator": {**annotator.describe(),
                       "splits": {sp: {"annotated": annot_stats[sp].annotated, "accepted": annot_stats[sp].accepted,
                                       "rejected": annot_stats[sp].rejected,
                                       "dropped": split_stats[sp].dropped_rejected,

@@ -1,7 +1,7 @@
 """Reading a built NuScenes-TP directory (the API the training and evaluation code use).
 
     ds = load_dataset("DS")
-    ds.metadata["options"]["layout"]
+    ds.options.prompt.layout              # the build's options (data/options.py), either metadata version
     recs = ds.records("train")            # list of record dicts, scenes in name order
     ds.image_path(recs[0], "CAM_FRONT")   # absolute path under the dataroot
     gt = ds.gt("val"); gt.traj; gt.occ_uniad  # npz arrays, maps unpacked on first access
@@ -13,11 +13,12 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 
 from llavida_core.data.occupancy import unpack
+from llavida_core.data.options import BuildOptions, nest_v1
 from llavida_core.errors import UserError
 from llavida_core.io import read_json, read_jsonl
-from llavida_core.prompts import Ablations, PromptOptions
 
 SPLITS = ("train", "val")
 
@@ -83,18 +84,34 @@ class SplitGT:
 
 
 class Dataset:
+    """A NuScenes-TP dataset directory: ``metadata.json``, ``records/<split>/*.jsonl``, ``gt/<split>.npz``."""
+
     def __init__(self, root) -> None:
         self.root = Path(root)
-        self.metadata = read_json(self.root / "metadata.json", "dataset metadata")
-        if self.metadata.get("schema_version") != 1:
-            raise UserError(f"{self.root / 'metadata.json'}: unsupported schema_version "
-                            f"{self.metadata.get('schema_version')!r}")
-        self.dataroot = Path(self.metadata["dataroot"])
+        meta = read_json(self.root / "metadata.json", "dataset metadata")
+        version = meta.get("schema_version") if isinstance(meta, dict) else None
+        if version not in (1, 2):
+            raise UserError(f"{self.root / 'metadata.json'}: unsupported schema_version {version!r}")
+        self.metadata = meta if version == 2 else upgrade_v1(meta)
+        try:
+            self.dataroot = Path(self.metadata["dataroot"])
+            self.options = BuildOptions.model_validate(self.metadata["options"])
+        except (KeyError, TypeError, ValidationError) as err:
+            raise UserError(f"{self.root / 'metadata.json'}: not a dataset's metadata ({_first(err)})") from None
         self._gt: dict[str, SplitGT] = {}
+
+    @property
+    def perception_source(self) -> str:
+        """The perception the prompts' objects came from (``gt``, or e.g. ``bevformer:/abs/results.json``)."""
+        return self.metadata.get("perception", {}).get("source") or self.options.perception
 
     @property
     def splits(self) -> list[str]:
         return [s for s in SPLITS if s in self.metadata.get("splits", {})]
+
+    def has_split(self, split: str) -> bool:
+        folder = self.root / "records" / split
+        return folder.is_dir() and any(folder.glob("*.jsonl"))
 
     def _check_split(self, split: str) -> None:
         if split not in self.splits:
@@ -105,16 +122,14 @@ class Dataset:
         return sorted((self.root / "records" / split).glob("*.jsonl"))
 
     def records(self, split: str) -> list[dict]:
-        out = []
-        for f in self.record_files(split):
-            out.extend(read_jsonl(f, "record file"))
-        return out
+        """A split's records, scenes in file-name order ([] for a split the build found no keyframes in)."""
+        return [r for f in self.record_files(split) for r in read_jsonl(f, "record file")]
 
     def image_path(self, record: dict, view: str) -> Path:
-        try:
-            return self.dataroot / record["cameras"][view]["path"]
-        except KeyError:
-            raise UserError(f"record {record.get('sample_token')} has no camera {view!r}") from None
+        cams = record.get("cameras") or {}
+        if view not in cams:
+            raise UserError(f"record {record.get('sample_token')}: no camera {view!r}")
+        return self.dataroot / cams[view]["path"]
 
     def gt(self, split: str) -> SplitGT:
         self._check_split(split)
@@ -122,14 +137,30 @@ class Dataset:
             self._gt[split] = SplitGT(self.root / "gt" / f"{split}.npz")
         return self._gt[split]
 
-    def prompt_options(self) -> PromptOptions:
-        """The prompt options the records were rendered with (to re-render or to check at prediction)."""
-        o = self.metadata["options"]
-        return PromptOptions(layout=o["layout"], views=o["views"], variant=o["prompt_variant"],
-                             ablations=Ablations(**o["ablations"]), object_history=o.get("object_history", False),
-                             answer_format=o.get("answer_format", "canonical"),
-                             history_format=o.get("history_format", "waypoints"),
-                             instruction=o.get("instruction", "paper"))
+
+def upgrade_v1(meta: dict) -> dict:
+    """A version-1 ``metadata.json`` in version 2's shape (same content: the prompt options nested, the
+    thresholds and the rejection policy inside ``options``, perception's resolution in ``perception``)."""
+    out = dict(meta)
+    options = dict(meta.get("options") or {})
+    details = options.pop("perception_details", None)
+    annotator = dict(meta.get("annotator") or {})
+    if "thresholds" in meta:
+        options["thresholds"] = out.pop("thresholds")
+    if "on_rejected" in annotator:
+        options["on_rejected"] = annotator.pop("on_rejected")
+    if annotator.get("name") in ("template", "openai"):
+        options["annotator"] = annotator["name"]
+    out.update(schema_version=2, options=nest_v1(options), annotator=annotator,
+               perception={"source": options.get("perception", "gt"), "details": details})
+    return out
+
+
+def _first(err: Exception) -> str:
+    if isinstance(err, ValidationError):
+        first = err.errors()[0]
+        return f"options.{'.'.join(map(str, first['loc']))}: {first['msg']}"
+    return f"missing {err}" if isinstance(err, KeyError) else str(err)
 
 
 def load_dataset(ds_dir) -> Dataset:

@@ -81,7 +81,7 @@ def check_model_options(model_dir, dataset) -> None:
     its weight files are not the ones llavida saved."""
     from llavida_core.training.checkpoints import check_digests, check_options
 
-    check_options(model_dir, dict(dataset.metadata.get("options", {})))
+    check_options(model_dir, dataset.options)
     check_digests(model_dir)
 
 

@@ -13,15 +13,12 @@ from llavida_core.errors import UserError
 from llavida_core.io import read_json, write_json
 
 TRAINING_FILE = "llavida_training.json"
-# Options that change what the model sees; a prediction must use the same ones. (``perception`` is not
-# here: the paper trains on GT objects and evaluates on detections. ``direct_ratio`` is a mixing ratio.)
-MATCHED_OPTIONS = ("layout", "views", "ablations", "prompt_variant", "object_history", "answer_format",
-                   "history_format", "instruction")
 
 
-def save_model(loaded, directory, *, backbone: str, data_options: dict, stage: str, extra: dict | None = None,
+def save_model(loaded, directory, *, backbone: str, data_options, stage: str, extra: dict | None = None,
                dtype: str | None = None):
-    """Save a stage's model (``dtype``: cast the saved weights, None: as they are) with its training record."""
+    """Save a stage's model (``dtype``: cast the saved weights, None: as they are) with its training record
+    (``data_options``: the dataset's :class:`~llavida_core.data.options.BuildOptions`)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     model = loaded.model
@@ -30,7 +27,8 @@ def save_model(loaded, directory, *, backbone: str, data_options: dict, stage: s
         loaded.model = model
     loaded.save(directory, dtype=dtype)
     write_json(directory / TRAINING_FILE, {"backbone": backbone, "stage": stage,
-                                           "data_options": data_options, **(extra or {}),
+                                           "data_options": data_options.model_dump(mode="json"),
+                                           **(extra or {}),
                                            "weights_sha256": weight_digests(directory)})
 
 
@@ -64,16 +62,23 @@ def training_options(model_dir) -> dict | None:
     return read_json(path) if path.is_file() else None
 
 
-def check_options(model_dir, data_options: dict) -> None:
-    """Raise a UserError when the model was trained with other data options than ``data_options``."""
+def check_options(model_dir, data_options) -> None:
+    """Raise a UserError when the model was trained with other prompt options than the dataset's
+    ``data_options`` (:class:`~llavida_core.data.options.BuildOptions`; the fields of ``MATCHED``)."""
+    from llavida_core.data.options import mismatch, prompt_of
+
     info = training_options(model_dir)
     if info is None:
         return  # not trained by llavida (e.g. a hub checkpoint): nothing to compare
-    trained = info.get("data_options", {})
-    for key in MATCHED_OPTIONS:
-        if key in trained and key in data_options and trained[key] != data_options[key]:
-            raise UserError(f"{Path(model_dir) / TRAINING_FILE}: model trained with {key}={trained[key]!r} "
-                            f"but the data uses {key}={data_options[key]!r}")
+    where = Path(model_dir) / TRAINING_FILE
+    try:
+        trained = prompt_of(info.get("data_options") or {})
+    except ValueError as err:  # pydantic's ValidationError too
+        raise UserError(f"{where}: data_options are not valid prompt options ({str(err).splitlines()[0]})") from None
+    differs = mismatch(trained, data_options.prompt)
+    if differs:
+        key, theirs, ours = differs
+        raise UserError(f"{where}: model trained with prompt.{key}={theirs!r} but the data uses prompt.{key}={ours!r}")
 
 
 def checkpoint_dirs(trainer_dir) -> list[Path]:

@@ -167,36 +167,3 @@ class PairCollator:
         if self.counter is not None:
             self.counter.add(batch)
         return batch
-
-
-
-
-
-class DatasetDir:
-    """A NuScenes-TP dataset directory: ``metadata.json``, ``records/<split>/*.jsonl``, ``gt/<split>.npz``."""
-
-    def __init__(self, path):
-        from llavida_core.io import read_json
-
-        self.path = Path(path)
-        self.metadata = read_json(self.path / "metadata.json", "dataset metadata")
-        self.dataroot = Path(self.metadata["dataroot"])
-
-    @property
-    def options(self) -> dict:
-        return dict(self.metadata.get("options", {}))
-
-    def has_split(self, split: str) -> bool:
-        folder = self.path / "records" / split
-        return folder.is_dir() and any(folder.glob("*.jsonl"))
-
-    def records(self, split: str) -> list[dict]:
-        from llavida_core.evaluation.baselines import read_records
-
-        return read_records(self.path, split)
-
-    def image_path(self, record: dict, view: str) -> Path:
-        cams = record.get("cameras", {})
-        if view not in cams:
-            raise UserError(f"record {record.get('sample_token')}: no camera {view!r}")
-        return self.dataroot / cams[view]["path"]

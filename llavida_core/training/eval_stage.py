@@ -59,8 +59,8 @@ def run_eval(ctx) -> None:
     if not samples:
         from llavida_core.errors import UserError
 
-        raise UserError(f"{dataset.path}: no {split} records to evaluate")
-    gt = subset_gt(load_gt(dataset.path, split=split), [s.token for s in samples])
+        raise UserError(f"{dataset.root}: no {split} records to evaluate")
+    gt = subset_gt(load_gt(dataset.root, split=split), [s.token for s in samples])
     stages, evaluations, standstill = {}, {}, {}
     for stage in MODEL_STAGES:
         if not ctx.complete(stage):
@@ -76,7 +76,7 @@ def run_eval(ctx) -> None:
         write_json(work / f"{stage}.json", stages[stage])
     baselines = {}
     for kind in cfg.eval.baselines:
-        preds = run_baseline(kind, dataset.path, split=split, seed=cfg.seed)
+        preds = run_baseline(kind, dataset.root, split=split, seed=cfg.seed)
         baselines[kind] = run_evaluation({t: preds[t] for t in gt.tokens if t in preds}, gt,
                                          allow_missing=True).out
         write_json(work / "baselines" / f"{kind}.json", baselines[kind])
@@ -90,7 +90,7 @@ def run_eval(ctx) -> None:
     if grpo_summary.is_file():
         s = read_json(grpo_summary)
         report["grpo"] = {k: s.get(k) for k in ("steps", "group_size", "rewards", "reward_first", "reward_last")}
-    report["perception"] = dataset.options.get("perception", "gt")
+    report["perception"] = dataset.perception_source
     if ctx.complete("sft"):
         report["sft_checkpoint"] = sft_checkpoint_note(ctx.run_dir)
     write_json(work / "report.json", report)
@@ -100,7 +100,7 @@ def run_eval(ctx) -> None:
         main = scored[-1]
         compare = {TITLES[s]: stages[s] for s in scored if s != main}
         compare.update(baselines)
-        write_report(stages[main], work, evaluation=evaluations[main], gt=gt, dataset=dataset.path, split=split,
+        write_report(stages[main], work, evaluation=evaluations[main], gt=gt, dataset=dataset.root, split=split,
                      compare=compare, name=TITLES[main])
         text = (work / "report.md").read_text(encoding="utf-8")
         write_text(work / "report.md", summary_markdown(report, ctx, len(samples)) + "\n" + text)

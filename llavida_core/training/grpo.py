@@ -98,7 +98,7 @@ def run_grpo(ctx) -> None:
     if not prompts:
         from llavida_core.errors import UserError
 
-        raise UserError(f"{rt.dataset().path}: no train sample has a complete GT trajectory to reward")
+        raise UserError(f"{rt.dataset().root}: no train sample has a complete GT trajectory to reward")
     policy = rt.load_stage_model("sft")
     reference = None
     if g.beta:

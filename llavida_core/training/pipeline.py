@@ -101,8 +101,16 @@ def _without_defaults(data, defaults):
             if k not in defaults or v != defaults[k]}
 
 
-def config_digest(config: RunConfig, stage: str) -> str:
-    data = _without_defaults(semantic(config.to_dict()), RunConfig().to_dict())
+def config_digest(config: RunConfig, stage: str, *, version: int = 2) -> str:
+    """The digest of what ``stage`` reads from the config. ``version=1``: as version 1 wrote it (the data
+    options flat), so the stage markers of run directories made then stay valid."""
+    data, defaults = semantic(config.to_dict()), RunConfig().to_dict()
+    if version == 1:
+        from llavida_core.data.options import flatten_v1
+
+        for d in (data, defaults):
+            d["data"] = {**d["data"], "options": flatten_v1(d["data"]["options"])}
+    data = _without_defaults(data, defaults)
     part = {}
     later = LATER_INPUTS.get(stage, ())
     for key in (*STAGE_INPUTS[stage], *later):  # "a.b" picks one field of a section
@@ -184,7 +192,8 @@ class Pipeline:
         for name in names:
             if self.ctx.complete(name):
                 marker = json.loads((self.ctx.final(name) / MARKER).read_text())
-                if marker.get("config") != config_digest(self.ctx.config, name):
+                if marker.get("config") not in (config_digest(self.ctx.config, name),
+                                                config_digest(self.ctx.config, name, version=1)):
                     raise UserError(f"{self.ctx.final(name)}: made with another config; use a new --output")
                 log(f"[{name}] complete, skipped ({self.ctx.final(name)})")
                 status[name] = "skipped"

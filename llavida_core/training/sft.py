@@ -129,7 +129,7 @@ def run_sft(ctx) -> None:
     work: Path = ctx.work
     train = rt.samples("train")
     if not train:
-        raise UserError(f"{dataset.path}: the train split has no records")
+        raise UserError(f"{dataset.root}: the train split has no records")
     loaded = rt.initial_model()
     base_dir = rt.base_model_dir(loaded, work)
     model_info = prepare_model(loaded, backbone.module_keys, cfg.sft)

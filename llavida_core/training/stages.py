@@ -74,18 +74,18 @@ class Runtime:
 
     # ---------------------------------------------------------------- data
     def dataset(self):
-        from llavida_core.training.data import DatasetDir
+        from llavida_core.data.dataset import Dataset
 
         if self._dataset is None:
-            self._dataset = DatasetDir(self.ctx.final("build"))
+            self._dataset = Dataset(self.ctx.final("build"))
         return self._dataset
 
     def eval_dataset(self):
         """The dataset the eval stage scores: the perception variant when one was built, else the main one."""
-        from llavida_core.training.data import DatasetDir
+        from llavida_core.data.dataset import Dataset
 
         variant = self.ctx.final("build") / EVAL_VARIANT
-        return DatasetDir(variant) if variant.is_dir() else self.dataset()
+        return Dataset(variant) if variant.is_dir() else self.dataset()
 
     def samples(self, split: str, limit: int | None = None, *, evaluation: bool = False, subset: str = "first"):
         """A split's samples in record order; ``limit`` keeps the first N (``subset="first"``) or N spread
@@ -180,11 +180,11 @@ class Runtime:
             return [s.target() for s in samples]
         from llavida_core.evaluation.groundtruth import load_gt
 
-        gt = load_gt(self.dataset().path, split=split)
+        gt = load_gt(self.dataset().root, split=split)
         index = gt.index()
         missing = next((s.token for s in samples if s.token not in index), None)
         if missing is not None:
-            raise UserError(f"{self.dataset().path}/gt/{split}.npz: no GT for sample {missing}")
+            raise UserError(f"{self.dataset().root}/gt/{split}.npz: no GT for sample {missing}")
         return [s.target({p: m[index[s.token]] for p, m in gt.occ.items()}) for s in samples]
 
     def callbacks(self, stage: str) -> list:
@@ -193,7 +193,7 @@ class Runtime:
 
 def run_build(ctx: Context) -> None:
     """Synthetic nuScenes (when no dataroot is given) + the NuScenes-TP dataset directory."""
-    from llavida_core.data.builder import BuildOptions, build_dataset
+    from llavida_core.data.builder import build_dataset
 
     cfg = ctx.config
     rt: Runtime = ctx.state["runtime"]
@@ -217,13 +217,7 @@ def run_build(ctx: Context) -> None:
             stage.rename(dataroot)
     elif not Path(dataroot).is_dir():
         raise UserError(f"--dataroot not found: {dataroot}")
-    from pydantic import ValidationError
-
-    try:
-        options = BuildOptions(**cfg.data.options)
-    except ValidationError as err:  # name the key
-        first = err.errors()[0]
-        raise UserError(f"data.options.{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+    options = cfg.data.options  # validated with the config, before anything was written
     summary = build_dataset(dataroot, cfg.data.version, ctx.work, split="all", options=options,
                             overwrite=True, registry=rt.registry)
     if cfg.eval.perception != "gt":  # the evaluation variant: same prompts, objects from the detector
