@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, WithJsonSchema
+
+from llavida_core.template import ChatTemplate
+from llavida_core.tiler import Tiler
 
 PRESETS = ("test", "tiny")
 
@@ -24,11 +27,15 @@ PRESETS = ("test", "tiny")
 class BackboneOptions(BaseModel):
     """Per-backbone load options; plugins subclass it. Listed by ``llavida plugins list --json``."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
     dtype: str = "float32"
     save_dtype: str = "auto"  # dtype of saved models; auto: the --model checkpoint's own (presets: as trained)
     trust_remote_code: bool = False  # never on by default (security)
-    tiler: str = "anyres_2x2_pool2"
+    # A registered tiler's name (Registry.backbone_options looks it up, a third party's too), or the Tiler.
+    tiler: str | Tiler = "anyres_2x2_pool2"
+    # A registered chat template's name (looked up as the tiler is), or the template; None: the backbone's own.
+    # It must write the same image placeholder as the backbone's (the processor expands that one).
+    template: Annotated[str | ChatTemplate | None, WithJsonSchema({"type": ["string", "null"]})] = None
 
 
 @dataclass(frozen=True)

@@ -129,17 +129,11 @@ def _resolve(*, backbone, preset, model, seed, data, config_file, profile) -> Ru
 
 def check_config(cfg: RunConfig, registry) -> None:
     """What ``llavida train`` checks before it starts, for one run (UserError, exit 2)."""
-    from llavida_core.reward import compose
-    from llavida_core.training.stages import check_finetune, check_model_source, check_reporters
+    from llavida_core.training.stages import check_run
 
     if cfg.preset is None and cfg.model is None:
         raise UserError("give --preset test|tiny or a model path (--models NAME=PATH / --model PATH)")
-    check_model_source(cfg, registry.backbone(cfg.backbone))
-    check_reporters(cfg)
-    check_finetune(cfg)
-    compose(registry, cfg.rewards, cfg.tpo.reward)  # unknown names, bad options: one line
-    if cfg.data.dataroot is not None and not Path(cfg.data.dataroot).is_dir():
-        raise UserError(f"--dataroot not found: {cfg.data.dataroot}")
+    check_run(cfg, registry)
 
 
 def compare_specs(registry, *, backbones: str | None, preset: str | None, models: dict[str, str],

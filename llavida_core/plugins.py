@@ -72,6 +72,18 @@ class Registry:
     def tiler(self, name: str):
         return self.get("tiler", name)
 
+    def backbone_options(self, backbone, options: dict | None = None):
+        """A backbone's load options (``backbone_options`` of a run config) with the tiler and the chat template
+        looked up here by name, so that those registered by any plugin can be chosen (UserError naming what is
+        wrong)."""
+        parsed = backbone.parse_options(dict(options or {}))
+        update = {}
+        if isinstance(parsed.tiler, str):
+            update["tiler"] = self.tiler(parsed.tiler)
+        if isinstance(parsed.template, str):
+            update["template"] = self.template(parsed.template)
+        return parsed.model_copy(update=update) if update else parsed
+
 
 def _plugin_version(pm: pluggy.PluginManager, plugin: object) -> str | None:
     for p, dist in pm.list_plugin_distinfo():

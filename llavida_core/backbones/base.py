@@ -144,6 +144,29 @@ class HFBackbone(Backbone):
         """Rewrite saved files so plain transformers loads them (a custom model type back to the stock one)."""
 
     # ------------------------------------------------------------ shared
+    def template_for(self, options: BackboneOptions) -> ChatTemplate:
+        """The options' chat template (a registered one, looked up by ``Registry.backbone_options``), or the
+        backbone's own; it must write the backbone's image placeholder."""
+        chosen = options.template
+        if chosen is None or chosen == self.chat_template.name:
+            return self.chat_template
+        if isinstance(chosen, str):
+            raise UserError(f"backbone {self.name} option template: {chosen!r} is a name; templates other than "
+                            f"{self.chat_template.name!r} are looked up through the plugin registry "
+                            f"(Registry.backbone_options)")
+        if chosen.image_placeholder != self.chat_template.image_placeholder:
+            raise UserError(f"backbone {self.name} option template: {chosen.name!r} writes images as "
+                            f"{chosen.image_placeholder!r}, the backbone's processor expands "
+                            f"{self.chat_template.image_placeholder!r}")
+        return chosen
+
+    @staticmethod
+    def _set_template(processor, template: ChatTemplate) -> None:
+        processor.chat_template = template.jinja
+        tokenizer = getattr(processor, "tokenizer", None)
+        if tokenizer is not None:
+            tokenizer.chat_template = template.jinja
+
     def real_config(self) -> dict:
         return vendored_config(self.config_package, self.config_file)
 
@@ -153,6 +176,7 @@ class HFBackbone(Backbone):
         """``quantization="nf4"``: the weights in 4 bits (bitsandbytes, for QLoRA; needs CUDA)."""
         options = self.parse_options(options)
         resolve_tiler(options.tiler)
+        self.template_for(options)  # a bad choice fails before anything loads
         path, kwargs = resolve_source(source)  # before the heavy imports: a bad path fails in milliseconds
 
         import torch
@@ -183,7 +207,10 @@ class HFBackbone(Backbone):
             lines = str(err).strip().splitlines() or [type(err).__name__]
             raise UserError(f"could not load {source}: {lines[0]}") from None
         model.eval()
-        return self.loaded_class(self, model, self.prepare_processor(processor, options), options)
+        processor = self.prepare_processor(processor, options)
+        if options.template is not None:  # chosen explicitly: over the checkpoint's own
+            self._set_template(processor, self.template_for(options))
+        return self.loaded_class(self, model, processor, options)
 
     def model_types(self) -> set[str]:
         """``model_type`` values of checkpoints this backbone loads: the real one and its model class's."""
@@ -219,10 +246,11 @@ class HFBackbone(Backbone):
             raise UserError(f"unknown preset {name!r} for backbone {self.name}; known: {', '.join(PRESETS)}")
         options = self.parse_options(options)
         resolve_tiler(options.tiler)
+        template = self.template_for(options)
         tokenizer = self.build_tokenizer(name)
-        tokenizer.chat_template = self.chat_template.jinja
+        tokenizer.chat_template = template.jinja
         processor = self.build_processor(tokenizer, name, options)
-        processor.chat_template = self.chat_template.jinja
+        self._set_template(processor, template)
         config_cls = self.model_class().config_class
         config = config_cls(**self.preset_config(tokenizer, name))
         # Seed only the weight init, restoring the caller's RNG afterwards.

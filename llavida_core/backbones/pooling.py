@@ -23,7 +23,8 @@ BUILTIN_TILERS = {t.name: t for t in (PAPER_TILER, IDENTITY_TILER)}
 
 
 def resolve_tiler(tiler: str | Tiler) -> Tiler:
-    """A tiler by name (the built-in ones), or the object itself."""
+    """The tiler itself, or a built-in one by name. Options parsed through ``Registry.backbone_options`` (what
+    the recipe does) already hold the object, looked up among every plugin's registered tilers."""
     if isinstance(tiler, Tiler):
         return tiler
     if tiler not in BUILTIN_TILERS:

@@ -46,14 +46,8 @@ def register(app: typer.Typer) -> None:
         """Run the LLaViDA recipe: dataset, SFT, TPO pairs, TPO (or GRPO), evaluation with baselines."""
         from llavida_core.cli import get_registry
         from llavida_core.config import deep_merge, parse_sets, resolve
-        from llavida_core.reward import compose
         from llavida_core.training.pipeline import parse_stages
-        from llavida_core.training.stages import (
-            check_finetune,
-            check_model_source,
-            check_reporters,
-            run_recipe,
-        )
+        from llavida_core.training.stages import check_run, run_recipe
 
         if preset is not None and model is not None:
             raise UserError("give either --preset or --model, not both")
@@ -82,17 +76,7 @@ def register(app: typer.Typer) -> None:
             overrides["grpo"] = {"report_to": loggers}
         overrides = deep_merge({k: v for k, v in overrides.items() if v is not None}, parse_sets(sets))
         cfg = resolve(file=config, overrides=overrides, profile=profile)
-        check_reporters(cfg)
-        check_finetune(cfg)
-        if cfg.backbone is None:
-            raise UserError("--backbone is required (or `backbone:` in --config)")
-        if cfg.preset is None and cfg.model is None:
-            raise UserError("give --preset test|tiny or --model PATH")
         registry = get_registry(ctx)
-        check_model_source(cfg, registry.backbone(cfg.backbone))  # unknown backbone: one line, exit 2
-        compose(registry, cfg.rewards, cfg.tpo.reward)  # unknown names, bad options: one line
-        registry.perception(cfg.eval.perception.partition(":")[0])
-        if cfg.data.dataroot is not None and not Path(cfg.data.dataroot).is_dir():
-            raise UserError(f"--dataroot not found: {cfg.data.dataroot}")
+        check_run(cfg, registry)
         run_dir = output or _default_output(cfg.backbone, cfg.preset, cfg.model, cfg.seed)
         run_recipe(run_dir, cfg, registry, names)

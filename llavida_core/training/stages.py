@@ -24,6 +24,26 @@ def check_model_source(cfg: RunConfig, backbone) -> None:
         raise UserError(f"--model: {err}") from None
 
 
+def check_run(cfg: RunConfig, registry) -> None:
+    """What ``llavida train`` (and each run of ``compare`` / ``ablate``) checks before any stage starts: one
+    line, exit 2, nothing written."""
+    from llavida_core.reward import compose
+
+    if cfg.backbone is None:
+        raise UserError("--backbone is required (or `backbone:` in --config)")
+    if cfg.preset is None and cfg.model is None:
+        raise UserError("give --preset test|tiny or --model PATH")
+    backbone = registry.backbone(cfg.backbone)
+    check_model_source(cfg, backbone)
+    registry.backbone_options(backbone, cfg.backbone_options)  # bad options, an unknown tiler
+    check_reporters(cfg)
+    check_finetune(cfg)
+    compose(registry, cfg.rewards, cfg.tpo.reward)  # unknown names, bad options
+    registry.perception(cfg.eval.perception.partition(":")[0])
+    if cfg.data.dataroot is not None and not Path(cfg.data.dataroot).is_dir():
+        raise UserError(f"--dataroot not found: {cfg.data.dataroot}")
+
+
 # report_to name -> the packages transformers looks for (any one of them will do)
 REPORTER_PACKAGES = {"tensorboard": ("tensorboard", "tensorboardX"), "wandb": ("wandb",), "mlflow": ("mlflow",),
                      "comet_ml": ("comet_ml",), "neptune": ("neptune",), "clearml": ("clearml",),
@@ -67,7 +87,7 @@ class Runtime:
         self.registry = registry
         self.config: RunConfig = ctx.config
         self.backbone = registry.backbone(self.config.backbone)
-        self.backbone_options = self.backbone.parse_options(dict(self.config.backbone_options))
+        self.backbone_options = registry.backbone_options(self.backbone, self.config.backbone_options)
         self._callbacks = callbacks or {}
         self._dataset = None
         self._samples: dict = {}

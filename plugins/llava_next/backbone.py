@@ -20,6 +20,7 @@ from llavida_core.backbone import BackboneOptions, ModuleKeys
 from llavida_core.backbones.base import HFBackbone, HFLoadedBackbone
 from llavida_core.backbones.pooling import resolve_tiler
 from llavida_core.errors import UserError
+from llavida_core.tiler import Tiler
 from llavida_plugins.llava_next.template import BOS, EOT, IMAGE, PAD, SPECIAL_TOKENS, Llama3Template
 
 # Small configs of the real architecture (CLIP ViT + LLaMA, untied LM head as in the 8B checkpoint).
@@ -66,9 +67,9 @@ def llama3_tokenizer(vocab: dict[str, int], merges: list[tuple[str, str]], chat_
     return fast
 
 
-def tiler_settings(tiler_name: str, tile_px: int) -> tuple[list[list[int]], int]:
-    """``(image_grid_pinpoints, spatial_pool_stride)`` for a tiler."""
-    tiler = resolve_tiler(tiler_name)
+def tiler_settings(tiler: str | Tiler, tile_px: int) -> tuple[list[list[int]], int]:
+    """``(image_grid_pinpoints, spatial_pool_stride)`` for a tiler (or a built-in tiler's name)."""
+    tiler = resolve_tiler(tiler)
     if not tiler.base_view:
         raise UserError(f"backbone llava_next option tiler: {tiler.name!r} has no base view, but LLaVA-NeXT "
                         f"always encodes one; use a tiler with base_view (e.g. anyres_2x2_pool2)")
@@ -209,11 +210,20 @@ class LlavaNextBackbone(HFBackbone):
             loaded = super().load(source, options, quantization=quantization)
         finally:
             log.removeFilter(quiet)
-        config = loaded.model.config
-        pinpoints, stride = tiler_settings(loaded.options.tiler, config.vision_config.image_size)
-        config.image_grid_pinpoints = pinpoints
-        config.spatial_pool_stride = stride
-        return loaded
+        return _tiled_model(loaded)
+
+    def preset(self, name: str, *, seed: int = 0, options: BackboneOptions | dict | None = None) -> HFLoadedBackbone:
+        return _tiled_model(super().preset(name, seed=seed, options=options))
+
+
+def _tiled_model(loaded: HFLoadedBackbone) -> HFLoadedBackbone:
+    """The model's grid and pooling set from the options' tiler, as its processor's (a preset's config is
+    built with the paper's tiler; a checkpoint's with whatever it was saved with)."""
+    config = loaded.model.config
+    pinpoints, stride = tiler_settings(loaded.options.tiler, config.vision_config.image_size)
+    config.image_grid_pinpoints = pinpoints
+    config.spatial_pool_stride = stride
+    return loaded
 
 
 __all__ = ["LlavaNextBackbone", "llama3_tokenizer"]
