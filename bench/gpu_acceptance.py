@@ -36,17 +36,17 @@ def latency_module():
     return module
 
 
-def real_inputs(lat, spec, config, name: str, answer_tokens: int, dtype, device, views: str = "all"):
+def real_inputs(lat, spec, config, answer_tokens: int, dtype, device, views: str = "all"):
     """A real-shaped SFT sample: the six-view prompt (``views="front"``: the front view only) +
     ``answer_tokens`` answer ids, prompt labels masked."""
     import torch
 
     from llavida_core.prompts import PromptOptions, prompt_messages
 
-    ids = lat.Ids(lat.VOCAB[name], config)
+    ids = lat.Ids(spec.vocabulary, config)
     kwargs, counts, wrappers = lat.image_inputs(spec, config, 6 if views == "all" else 1)
     messages = prompt_messages(lat.sample_record(), PromptOptions(layout="paper", views=views))
-    inputs = lat.encode_prompt(spec, ids, messages, counts, wrappers, "", mm_types=name == "qwen25vl")
+    inputs = lat.encode_prompt(spec, ids, messages, counts, wrappers, "")
     prompt_len = inputs["input_ids"].shape[1]
     answer = torch.tensor([[1000 + i % 5000 for i in range(answer_tokens)]], dtype=torch.long)
     inputs["input_ids"] = torch.cat([inputs["input_ids"], answer], dim=1)
@@ -100,7 +100,7 @@ def sft_steps(lat, spec, config, name, args, device, dtype, *, lora: bool) -> di
         model.activation_checkpointing_enable(activation_checkpointing_kwargs={"use_reentrant": False})
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=1e-6)
-    inputs, labels, vision = real_inputs(lat, spec, config, name, args.answer_tokens, dtype, device, args.views)
+    inputs, labels, vision = real_inputs(lat, spec, config, args.answer_tokens, dtype, device, args.views)
     weights = (labels != -100).float()
     times = []
     for step in range(args.steps + 1):
@@ -132,7 +132,7 @@ def tpo_sampling(lat, spec, config, name, args, device, dtype) -> dict:
 
     model = lat.build_model(spec, config, device, dtype)
     shim = lat.Shim(model, spec)
-    inputs, _, vision = real_inputs(lat, spec, config, name, 0, dtype, device, args.views)
+    inputs, _, vision = real_inputs(lat, spec, config, 0, dtype, device, args.views)
     item = Encoded(inputs={k: v.cpu() for k, v in inputs.items()})
     n = args.sample_tokens
     with torch.inference_mode():
@@ -188,9 +188,9 @@ def main(argv: list[str] | None = None) -> dict:
     spec = lat.backbone_spec(name)
     config = spec.real_config()
     if args.tiny:
-        config = lat.shrink(config, name)
+        config = lat.shrink(config)
     elif args.depth_fraction < 1:
-        config = lat.cut_depth(config, name, args.depth_fraction)
+        config = lat.cut_depth(config, args.depth_fraction)
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
     result = {"environment": {"torch": torch.__version__, "transformers": transformers.__version__,
                               "device": str(device), "dtype": args.dtype, "tiny": args.tiny,

@@ -51,7 +51,6 @@ ANSWER_TOKENS = {
     "llama3": {"full": 1086 + 1, "direct": 101 + 1, "compact": 34 + 1},
     "qwen": {"full": 1311 + 1, "direct": 117 + 1, "compact": 46 + 1},
 }
-VOCAB = {"llava_next": "llama3", "qwen25vl": "qwen", "internvl": "qwen"}
 QUICKTOK = {"llama3": "llama3", "qwen": "qwen3"}
 MODES = {  # name: (layout, views, answer form, prefix cache)
     "full": ("paper", "all", "full", False),
@@ -83,24 +82,27 @@ def import_llavida():
         spec.loader.exec_module(module)
 
 
+def registry():
+    """The plugin registry: the installed entry points, or (this checkout not installed, as on a bare GPU
+    machine) the built-in plugin modules that registry.yaml lists."""
+    import yaml
+
+    from llavida_core.plugins import load_registry
+
+    found = load_registry()
+    if found.names("backbone"):
+        return found
+    manifest = yaml.safe_load((ROOT / "registry.yaml").read_text(encoding="utf-8"))["plugins"]
+    return load_registry(load_entry_points=False, extra_plugins=[
+        (importlib.import_module(p["module"]), name) for name, p in manifest.items()])
+
+
 def backbone_spec(name: str):
-    if name == "qwen25vl":
-        from llavida_plugins.qwen25vl.backbone import Qwen25VL
-
-        return Qwen25VL()
-    if name == "internvl":
-        from llavida_plugins.internvl.backbone import InternVL
-
-        return InternVL()
-    if name == "llava_next":
-        from llavida_plugins.llava_next.backbone import LlavaNextBackbone
-
-        return LlavaNextBackbone()
-    raise SystemExit(f"unknown backbone {name!r}")
+    return registry().backbone(name)
 
 
 # ---------------------------------------------------------------- config
-def shrink(config: dict, name: str) -> dict:
+def shrink(config: dict) -> dict:
     """Tiny widths and depths, real vocabulary and image geometry (CPU smoke runs)."""
     c = json.loads(json.dumps(config))
     t = c["text_config"]
@@ -112,8 +114,9 @@ def shrink(config: dict, name: str) -> dict:
     if t.get("max_window_layers"):
         t["max_window_layers"] = 2
     v = c["vision_config"]
-    if name == "qwen25vl":
-        t["rope_parameters"] = {**t.get("rope_parameters", {}), "mrope_section": [2, 3, 3]}
+    if "mrope_section" in t.get("rope_parameters", {}):  # 3-D RoPE over head_dim 16
+        t["rope_parameters"] = {**t["rope_parameters"], "mrope_section": [2, 3, 3]}
+    if "depth" in v:  # Qwen2.5-VL's tower
         v.update(depth=1, hidden_size=32, intermediate_size=64, num_heads=2, out_hidden_size=64,
                  fullatt_block_indexes=[0])
     else:
@@ -123,7 +126,7 @@ def shrink(config: dict, name: str) -> dict:
     return c
 
 
-def cut_depth(config: dict, name: str, fraction: float) -> dict:
+def cut_depth(config: dict, fraction: float) -> dict:
     """Real widths, ``fraction`` of the LM's and the vision tower's layers (at least one each)."""
     c = json.loads(json.dumps(config))
     t = c["text_config"]
@@ -163,47 +166,15 @@ def build_model(spec, config: dict, device, dtype):
 
 
 # ---------------------------------------------------------------- images
-def image_inputs(spec, config: dict, n_images: int) -> tuple[dict, list[int], list[str]]:
+def image_inputs(spec, config: dict, n_images: int) -> tuple[dict, list[int], tuple[str, str]]:
     """``(model kwargs, vision tokens per image, wrapper texts)`` for ``n_images`` 1600x900 images, through
-    the backbone's real image-processor settings."""
+    the backbone's real image-processor settings (``HFBackbone.real_image_inputs``)."""
     import numpy as np
     from PIL import Image
 
     rng = np.random.default_rng(0)
     images = [Image.fromarray((rng.random((*IMAGE_HW, 3)) * 255).astype("uint8")) for _ in range(n_images)]
-    options = spec.options()
-    per_image = int(spec.vision_tokens(config, IMAGE_HW, options)["vision_tokens"])
-    if spec.name == "qwen25vl":
-        from transformers import Qwen2VLImageProcessor
-
-        holder = spec.prepare_processor(SimpleNamespace(image_processor=Qwen2VLImageProcessor()), options)
-        out = holder.image_processor(images=images, return_tensors="pt")
-        merge = config["vision_config"]["spatial_merge_size"]
-        counts = [int(g.prod()) // merge ** 2 for g in out["image_grid_thw"]]
-        return {"pixel_values": out["pixel_values"], "image_grid_thw": out["image_grid_thw"]}, counts, ["", ""]
-    if spec.name == "internvl":
-        from transformers import GotOcr2ImageProcessor
-
-        from llavida_plugins.internvl.backbone import IMAGENET_MEAN, IMAGENET_STD
-
-        tile = config["vision_config"]["image_size"][0]
-        ip = GotOcr2ImageProcessor(size={"height": tile, "width": tile}, image_mean=IMAGENET_MEAN,
-                                   image_std=IMAGENET_STD, **spec.tiling(options))
-        out = ip(images=images, return_tensors="pt")
-        return {"pixel_values": out["pixel_values"]}, [per_image] * n_images, ["<img>", "</img>"]
-    if spec.name == "llava_next":
-        from transformers import LlavaNextImageProcessor
-
-        from llavida_plugins.llava_next.backbone import tiler_settings
-
-        size = config["vision_config"]["image_size"]
-        pinpoints, _ = tiler_settings(options.tiler, size)
-        ip = LlavaNextImageProcessor(size={"shortest_edge": size}, crop_size={"height": size, "width": size},
-                                     image_grid_pinpoints=pinpoints, do_pad=True)
-        out = ip(images=images, return_tensors="pt")
-        return {"pixel_values": out["pixel_values"], "image_sizes": out["image_sizes"]}, [per_image] * n_images, \
-            ["", ""]
-    raise SystemExit(f"no image inputs for {spec.name}")
+    return spec.real_image_inputs(config, images, spec.options())
 
 
 # ---------------------------------------------------------------- prompt
@@ -251,8 +222,7 @@ class Ids:
         return [t if t < self.vocab_size else 0 for t in out]
 
 
-def encode_prompt(spec, ids: Ids, messages: list[dict], counts: list[int], wrappers: list[str], prefix: str,
-                  mm_types: bool):
+def encode_prompt(spec, ids: Ids, messages: list[dict], counts: list[int], wrappers: tuple[str, str], prefix: str):
     """input ids of the rendered prompt: each image placeholder -> wrappers + ``counts[i]`` image tokens."""
     import torch
 
@@ -269,7 +239,7 @@ def encode_prompt(spec, ids: Ids, messages: list[dict], counts: list[int], wrapp
             seq += pre + [ids.image_id] * counts[i] + post
             types += [0] * len(pre) + [1] * counts[i] + [0] * len(post)
     inputs = {"input_ids": torch.tensor([seq]), "attention_mask": torch.ones(1, len(seq), dtype=torch.long)}
-    if mm_types:
+    if spec.token_type_ids:
         inputs["mm_token_type_ids"] = torch.tensor([types])
     return inputs
 
@@ -305,14 +275,14 @@ def run_backbone(name: str, args, device, dtype) -> dict:
     spec = backbone_spec(name)
     config = spec.real_config()
     if args.tiny:
-        config = shrink(config, name)
+        config = shrink(config)
     elif args.depth_fraction < 1:
-        config = cut_depth(config, name, args.depth_fraction)
+        config = cut_depth(config, args.depth_fraction)
     t0 = time.perf_counter()
     model = build_model(spec, config, device, dtype)
     build_s = time.perf_counter() - t0
     shim = Shim(model, spec)
-    vocab = VOCAB[name]
+    vocab = spec.vocabulary
     lengths = {**ANSWER_TOKENS[vocab], **args.lengths}
     ids = Ids(vocab, config)
     record = sample_record()
@@ -325,7 +295,7 @@ def run_backbone(name: str, args, device, dtype) -> dict:
         kwargs, counts, wrappers = vision[views]
         messages = prompt_messages(record, PromptOptions(layout=layout, views=views))
         prefix = {"full": "", "direct": DIRECT_TRIGGER, "compact": COMPACT_HEADER}[answer]
-        inputs = encode_prompt(spec, ids, messages, counts, wrappers, prefix, mm_types=name == "qwen25vl")
+        inputs = encode_prompt(spec, ids, messages, counts, wrappers, prefix)
         inputs.update({k: (v.to(dtype) if v.is_floating_point() else v) for k, v in kwargs.items()})
         item = Encoded(inputs=inputs)
         n_out = int(lengths[answer])
@@ -399,7 +369,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     device = torch.device(args.device)
     dtype = getattr(torch, args.dtype)
-    names = ["qwen25vl", "internvl", "llava_next"] if args.backbone == "all" else args.backbone.split(",")
+    names = registry().names("backbone") if args.backbone == "all" else args.backbone.split(",")
     env = {"torch": torch.__version__, "transformers": transformers.__version__, "python": platform.python_version(),
            "device": str(device), "dtype": args.dtype,
            "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,

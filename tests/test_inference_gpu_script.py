@@ -31,14 +31,31 @@ def test_cut_depth_keeps_widths_and_the_share_of_full_attention_blocks():
     module.import_llavida()
     for name in ("qwen25vl", "internvl", "llava_next"):
         real = module.backbone_spec(name).real_config()
-        cut = module.cut_depth(real, name, 0.25)
+        cut = module.cut_depth(real, 0.25)
         assert cut["text_config"]["hidden_size"] == real["text_config"]["hidden_size"]
         assert cut["text_config"]["num_hidden_layers"] == round(real["text_config"]["num_hidden_layers"] / 4)
         key = "depth" if "depth" in real["vision_config"] else "num_hidden_layers"
         assert cut["vision_config"][key] == round(real["vision_config"][key] / 4)
         assert real["text_config"]["num_hidden_layers"] > cut["text_config"]["num_hidden_layers"]  # a copy
-    qwen = module.cut_depth(module.backbone_spec("qwen25vl").real_config(), "qwen25vl", 0.25)
+    qwen = module.cut_depth(module.backbone_spec("qwen25vl").real_config(), 0.25)
     assert qwen["vision_config"]["fullatt_block_indexes"] == [7]  # 1 in 8 as in [7, 15, 23, 31] of 32
+
+
+def test_real_image_inputs_match_the_counted_vision_tokens_for_every_backbone():
+    """The benchmark's image path is each plugin's ``real_image_inputs`` (no branching on backbone names)."""
+    spec = importlib.util.spec_from_file_location("gpu_latency", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.import_llavida()
+    names = module.registry().names("backbone")
+    assert names == ["internvl", "llava_next", "qwen25vl"]
+    for name in names:
+        backbone = module.backbone_spec(name)
+        config = backbone.real_config()
+        kwargs, counts, wrappers = module.image_inputs(backbone, config, 2)
+        per_image = backbone.vision_tokens(config, module.IMAGE_HW, backbone.options())["vision_tokens"]
+        assert counts == [per_image] * 2 and kwargs["pixel_values"].shape[0] > 0
+        assert len(wrappers) == 2 and backbone.vocabulary in module.ANSWER_TOKENS
 
 
 def test_modes_run_in_the_given_order_and_llava_next_caches_its_system_turn(tmp_path):

@@ -109,6 +109,10 @@ class HFBackbone(Backbone):
     loaded_class: ClassVar[type[HFLoadedBackbone]] = HFLoadedBackbone
     tiler: ClassVar[str] = "anyres_2x2_pool2"  # default tiler (the paper's)
     preset_sizes: ClassVar[dict[str, dict]] = {}
+    # For benchmarks of real-size models without their tokenizer files (bench/gpu_latency.py): the real
+    # vocabulary's family (``llama3`` / ``qwen``), and whether the forward reads ``mm_token_type_ids``.
+    vocabulary: ClassVar[str] = "qwen"
+    token_type_ids: ClassVar[bool] = False
 
     # ------------------------------------------------------------ model-specific parts
     @abc.abstractmethod
@@ -139,6 +143,13 @@ class HFBackbone(Backbone):
     def prepare_processor(self, processor, options: BackboneOptions):
         """Apply load options to a loaded processor (e.g. resolution budgets). Returns it."""
         return processor
+
+    def real_image_inputs(self, config: dict, images: list, options: BackboneOptions) -> tuple[dict, list[int],
+                                                                                             tuple[str, str]]:
+        """For a real-size model without its processor files (latency benchmarks): the model kwargs of
+        ``images`` through the image processor the options configure, the vision tokens of each image, and
+        the text the processor writes before and after each image's tokens."""
+        raise NotImplementedError(f"backbone {self.name} has no real_image_inputs")
 
     def after_save(self, directory: Path) -> None:
         """Rewrite saved files so plain transformers loads them (a custom model type back to the stock one)."""

@@ -123,6 +123,16 @@ class InternVL(HFBackbone):
         views = tiler.grid[0] * tiler.grid[1]
         return {"crop_to_patches": True, "min_patches": views, "max_patches": views}
 
+    def real_image_inputs(self, config: dict, images: list, options: BackboneOptions):
+        from transformers import GotOcr2ImageProcessor
+
+        tile = config["vision_config"]["image_size"][0]
+        ip = GotOcr2ImageProcessor(size={"height": tile, "width": tile}, image_mean=IMAGENET_MEAN,
+                                   image_std=IMAGENET_STD, **self.tiling(options))
+        out = ip(images=images, return_tensors="pt")
+        per_image = int(self.vision_tokens(config, images[0].size[::-1], options)["vision_tokens"])
+        return {"pixel_values": out["pixel_values"]}, [per_image] * len(images), ("<img>", "</img>")
+
     def prepare_processor(self, processor, options: BackboneOptions):
         # On the processor itself, so trl and anything else calling it see the same token counts.
         for key, value in self.tiling(options).items():

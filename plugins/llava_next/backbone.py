@@ -97,6 +97,7 @@ class LlavaNextBackbone(HFBackbone):
     config_package = "llavida_plugins.llava_next"
     options: ClassVar[type[BackboneOptions]] = BackboneOptions
     preset_sizes = PRESET_SIZES
+    vocabulary = "llama3"
     # Real parameter-name prefixes (transformers 5). `image_newline` (the learned row-end embedding) is
     # part of the vision-language connector, so it trains with the projector.
     module_keys = ModuleKeys(
@@ -156,6 +157,18 @@ class LlavaNextBackbone(HFBackbone):
         n = pooled_token_count(*image_hw, image_size=vision["image_size"], patch_size=vision["patch_size"],
                                stride=stride, pinpoints=pinpoints)
         return {"vision_tokens": n, "placeholder_tokens": n}
+
+    def real_image_inputs(self, config: dict, images: list, options: BackboneOptions):
+        from transformers import LlavaNextImageProcessor
+
+        size = config["vision_config"]["image_size"]
+        pinpoints, _ = tiler_settings(options.tiler, size)
+        ip = LlavaNextImageProcessor(size={"shortest_edge": size}, crop_size={"height": size, "width": size},
+                                     image_grid_pinpoints=pinpoints, do_pad=True)
+        out = ip(images=images, return_tensors="pt")
+        per_image = int(self.vision_tokens(config, images[0].size[::-1], options)["vision_tokens"])
+        return {"pixel_values": out["pixel_values"], "image_sizes": out["image_sizes"]}, [per_image] * len(images), \
+            ("", "")
 
     # ------------------------------------------------------------ tiler applied to loaded checkpoints
     def prepare_processor(self, processor, options: BackboneOptions):

@@ -119,6 +119,7 @@ class Qwen25VL(HFBackbone):
     config_file = "qwen25vl.config.json"
     chat_template = QwenChatTemplate()
     image_token = "<|image_pad|>"
+    token_type_ids = True  # get_rope_index reads which positions are image tokens
     module_keys = ModuleKeys(
         vision=("model.visual.",),
         projector=("model.visual.merger.",),
@@ -136,6 +137,17 @@ class Qwen25VL(HFBackbone):
         view_tokens = (options.view_pixels // PATCH_PIXELS) ** 2
         budget = tiler_token_budget(resolve_tiler(options.tiler), view_tokens)
         return options.min_pixels, budget * MERGE_PIXELS**2
+
+    def real_image_inputs(self, config: dict, images: list, options: QwenOptions):
+        from types import SimpleNamespace
+
+        from transformers import Qwen2VLImageProcessor
+
+        holder = self.prepare_processor(SimpleNamespace(image_processor=Qwen2VLImageProcessor()), options)
+        out = holder.image_processor(images=images, return_tensors="pt")
+        merge = config["vision_config"]["spatial_merge_size"]
+        counts = [int(g.prod()) // merge ** 2 for g in out["image_grid_thw"]]
+        return {"pixel_values": out["pixel_values"], "image_grid_thw": out["image_grid_thw"]}, counts, ("", "")
 
     def prepare_processor(self, processor, options: QwenOptions):
         from transformers.image_utils import SizeDict
