@@ -257,10 +257,8 @@ class Shim:
     def collate(self, items, *, padding_side="left"):
         return self._encoding.collate(items, pad_token_id=0, padding_side=padding_side)
 
-    def positions(self):  # LoadedBackbone's default: the engine's 1-D / get_rope_index scheme
-        from llavida_core.inference.engine import Positions
-
-        return Positions(self.model)
+    def positions(self):  # the backbone's own scheme (its loaded class's method reads only .model)
+        return self.spec.loaded_class.positions(self)
 
 
 # ---------------------------------------------------------------- timing

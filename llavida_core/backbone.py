@@ -96,8 +96,8 @@ class LoadedBackbone(abc.ABC):
 
     def positions(self):
         """Position ids for the prefix-cached decoder (``prompt(ids, mask, batch) -> (positions, delta)``,
-        ``step(text_index, delta)``): by default 1-D, or the model's own 3-D ``get_rope_index`` (Qwen2-VL
-        family) when it has one (``llavida_core.inference.engine.Positions``)."""
+        ``step(text_index, delta)``): by default 1-D (``llavida_core.inference.engine.Positions``); a family with
+        another scheme overrides this (Qwen2.5-VL: ``llavida_core.backbones.positions.RopeIndexPositions``)."""
         from llavida_core.inference.engine import Positions
 
         return Positions(self.model)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from llavida_core.evaluation.metrics import HORIZONS, PROTOCOLS
-from llavida_core.evaluation.report import PROTOCOL_TITLES, _pyplot, _save
+from llavida_core.evaluation.report import PROTOCOL_TITLES, pyplot, save_png
 from llavida_core.io import write_json, write_text
 
 # Table 2's columns (the prompt ablations), in its order.
@@ -135,7 +135,7 @@ def _tick(name: str, rows: dict[str, dict]) -> str:
 
 def plot_averages(rows: dict[str, dict], baselines: dict[str, dict], path: Path, title: str) -> None:
     """Grouped bars: 3 s average L2 and collision per row, ST-P3 and UniAD; unscored rows say so."""
-    plt = _pyplot()
+    plt = pyplot()
     names = list(rows) + list(baselines)
     data = {**rows, **baselines}
     fig, axes = plt.subplots(1, 2, figsize=(max(6.0, 1.4 * len(names) + 3), 4))
@@ -157,7 +157,7 @@ def plot_averages(rows: dict[str, dict], baselines: dict[str, dict], path: Path,
     axes[0].legend(fontsize=8)
     fig.suptitle(title)
     fig.tight_layout()
-    _save(fig, path)
+    save_png(fig, path)
     plt.close(fig)
 
 

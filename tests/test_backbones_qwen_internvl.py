@@ -64,7 +64,9 @@ def test_presets_sizes_and_generation(reg, name):
     assert 200_000 < n_test < 500_000 and 1_000_000 < n_tiny < 10_000_000, (n_test, n_tiny)
     assert len(tiny.tokenizer) > len(test.tokenizer)
     images = [Image.fromarray(np.full((56, 84, 3), 128, np.uint8))]
-    texts = test.generate([test.encode(_msgs(), images)], max_new_tokens=5, do_sample=False)
+    from llavida_core.inference.sampling import greedy_answers
+
+    texts = greedy_answers(test, [test.encode(_msgs(), images)], 5)
     assert len(texts) == 1 and isinstance(texts[0], str)
     # The caller's RNG is untouched by the seeded weight init.
     torch.manual_seed(123)

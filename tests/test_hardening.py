@@ -79,7 +79,7 @@ def test_a_non_finite_loss_stops_training_with_one_line(tmp_path):
     from llavida_core.backbone import ModuleKeys
     from llavida_core.config import SFTConfig
     from llavida_core.training.loss import span_weights
-    from llavida_core.training.trl_seam import make_trainer, training_arguments
+    from llavida_core.training.trl_seam import WeightedSFTTrainer, training_arguments
 
     model = Qwen2ForCausalLM(Qwen2Config(vocab_size=40, hidden_size=16, intermediate_size=32, num_hidden_layers=1,
                                          num_attention_heads=2, num_key_value_heads=1))
@@ -91,10 +91,9 @@ def test_a_non_finite_loss_stops_training_with_one_line(tmp_path):
     item = {"input_ids": ids, "attention_mask": torch.ones_like(ids), "labels": labels, "span_ids": spans,
             "loss_weights": span_weights(spans, labels, 1.2)}
     keys = ModuleKeys(vision=("none.",), projector=("none.",), language=("model.", "lm_head"))
-    trainer = make_trainer("sft", model=model, dataset=[item], collator=lambda items: items[0], module_keys=keys,
-                           args=training_arguments(SFTConfig(max_steps=1, per_device_batch=1, global_batch=1),
-                                                   tmp_path, seed=0, disable_tqdm=True),
-                           lr_parts={"lr_llm": 1e-3, "lr_vision": 1e-3, "lr_projector": None})
+    conf = SFTConfig(max_steps=1, per_device_batch=1, global_batch=1, lr_llm=1e-3, lr_vision=1e-3)
+    trainer = WeightedSFTTrainer(model=model, train_dataset=[item], data_collator=lambda items: items[0],
+                                 module_keys=keys, args=training_arguments(conf, tmp_path, seed=0, disable_tqdm=True))
     with pytest.raises(UserError, match=r"SFT step 1: the loss is nan \(not finite\)"):
         trainer.train()
 

@@ -376,7 +376,7 @@ def _checked_world():
 
 
 def test_check_precision_recall_coverage_and_histogram(tmp_path):
-    from llavida_core.commands.perception_cmd import check_report
+    from llavida_core.perception_check import check_report
 
     nusc, val, _train, results = _checked_world()
     results[val[0]] = results[val[0]][1:]  # one miss (recall 14/15)
@@ -398,7 +398,7 @@ def test_check_precision_recall_coverage_and_histogram(tmp_path):
 
 
 def test_check_missing_samples_error_or_count(tmp_path):
-    from llavida_core.commands.perception_cmd import check_report
+    from llavida_core.perception_check import check_report
 
     nusc, val, train, results = _checked_world()
     del results[val[3]]

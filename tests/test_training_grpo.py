@@ -197,12 +197,10 @@ def test_one_grpo_step_raises_the_probability_of_the_higher_reward_answer(tmp_pa
 
     cfg = GRPOConfig(lr_llm=1e-3, lr_projector=1e-3, max_steps=1, per_device_batch=1, global_batch=1,
                      warmup_ratio=0.0, lr_scheduler="constant", save_steps=10)
-    trainer = trl_seam.make_trainer(
-        "grpo", model=loaded.model, args=trl_seam.training_arguments(cfg, tmp_path, seed=0, disable_tqdm=True),
-        dataset=[0], collator=lambda items: {"index": torch.tensor(items)}, module_keys=backbone.module_keys,
-        lr_parts={"lr_llm": cfg.lr_llm, "lr_vision": 0.0, "lr_projector": cfg.lr_projector},
-        grpo={"beta": 0.04, "clip_eps": 0.2, "iterations": 1, "rollout": rollout,
-              "reference": reference.model.eval()})
+    trainer = trl_seam.OnlineGRPOTrainer(
+        model=loaded.model, args=trl_seam.training_arguments(cfg, tmp_path, seed=0, disable_tqdm=True),
+        train_dataset=[0], data_collator=lambda items: {"index": torch.tensor(items)},
+        module_keys=backbone.module_keys, rollout=rollout, reference=reference.model.eval())
     trainer.train()
     after = (_answer_logp(loaded, messages, good), _answer_logp(loaded, messages, bad))
     assert after[0] > before[0] and after[1] < before[1]

@@ -12,7 +12,6 @@ from llavida_core.training.trl_seam import (
     PairwiseDPOTrainer,
     WeightedSFTTrainer,
     grad_accum_steps,
-    make_trainer,
     parameter_groups,
     training_arguments,
 )
@@ -42,12 +41,11 @@ def batch(seed, b=1, t=10):
 
 
 def _trainer(tmp_path, model, cls=WeightedSFTTrainer, **cfg):
-    conf = SFTConfig(**{"per_device_batch": 1, "global_batch": 2, "max_steps": 1, "lr_llm": 1e-3, **cfg})
+    kind = TPOConfig if cls is PairwiseDPOTrainer else SFTConfig
+    conf = kind(**{"per_device_batch": 1, "global_batch": 2, "max_steps": 1, "lr_llm": 1e-3, "lr_vision": 1e-4,
+                   **cfg})
     args = training_arguments(conf, tmp_path / "out", seed=0, disable_tqdm=True)
-    trainer = cls(model=model, args=args)
-    trainer.module_keys = KEYS
-    trainer.lr_parts = {"lr_llm": 1e-3, "lr_vision": 1e-4, "lr_projector": None}
-    return trainer
+    return cls(model=model, args=args, module_keys=KEYS)
 
 
 def test_accumulated_gradient_equals_one_big_batch(tmp_path):
@@ -79,6 +77,21 @@ def test_training_arguments_cpu_defaults(tmp_path):
     assert grad_accum_steps(4, 1, 4) == 1
 
 
+def test_the_arguments_carry_each_stages_settings(tmp_path):
+    from llavida_core.config import GRPOConfig
+
+    sft = training_arguments(SFTConfig(lr_llm=1e-3, lr_vision=1e-5, lr_projector=2e-4), tmp_path, seed=0)
+    assert (sft.learning_rate, sft.lr_vision, sft.lr_projector) == (1e-3, 1e-5, 2e-4)
+    tpo = training_arguments(TPOConfig(beta=0.3, rpo_alpha=1.0), tmp_path, seed=0)
+    assert (type(tpo).__name__, tpo.beta, tpo.rpo_alpha) == ("TPOArguments", 0.3, 1.0)
+    grpo = training_arguments(GRPOConfig(beta=0.0, clip_eps=0.1, iterations=2), tmp_path, seed=0)
+    assert (type(grpo).__name__, grpo.beta, grpo.clip_eps, grpo.iterations) == ("GRPOArguments", 0.0, 0.1, 2)
+    # the optimizer's groups come from the arguments: no attribute set after construction
+    trainer = WeightedSFTTrainer(model=tiny_lm(), args=sft, module_keys=KEYS)
+    lrs = {g["name"]: g["lr"] for g in trainer.create_optimizer().param_groups}
+    assert lrs == {"vision": 1e-5, "projector": 2e-4, "language": 1e-3}
+
+
 def test_parameter_groups_use_per_part_learning_rates():
     model = tiny_lm()
     model.model.embed_tokens.weight.requires_grad_(False)
@@ -91,8 +104,8 @@ def test_parameter_groups_use_per_part_learning_rates():
 
 def test_dpo_trainer_loss_is_the_paper_loss(tmp_path):
     model = tiny_lm()
-    trainer = _trainer(tmp_path, model, cls=PairwiseDPOTrainer)
-    trainer.beta, trainer._pair_stats = 0.1, []
+    trainer = _trainer(tmp_path, model, cls=PairwiseDPOTrainer, beta=0.1)
+    assert type(trainer.args).__name__ == "TPOArguments" and trainer.args.rpo_alpha == 0.0
     chosen, rejected = batch(5, b=2), batch(6, b=2)
     inputs = {k: torch.cat([chosen[k], rejected[k]]) for k in ("input_ids", "attention_mask", "labels")}
     inputs["ref_logps"] = torch.tensor([[-30.0, -31.0], [-28.0, -27.5]])
@@ -102,14 +115,14 @@ def test_dpo_trainer_loss_is_the_paper_loss(tmp_path):
     want = dpo_loss(logps[:2], logps[2:], inputs["ref_logps"][:, 0], inputs["ref_logps"][:, 1], 0.1).mean()
     assert float(got.detach()) == pytest.approx(float(want.detach()), rel=1e-5)
     # the opt-in rpo_alpha adds alpha x the mean NLL per token of the chosen answers
-    trainer.rpo_alpha = 0.5
+    trainer = _trainer(tmp_path, model, cls=PairwiseDPOTrainer, beta=0.1, rpo_alpha=0.5)
     with_sft = trainer.compute_loss(model, dict(inputs))
     tokens = (inputs["labels"][:2, 1:] != -100).sum()
     nll = -logps[:2].sum() / tokens
     assert float(with_sft.detach()) == pytest.approx(float((want + 0.5 * nll).detach()), rel=1e-5)
 
 
-def test_make_trainer_trains_and_saves_checkpoints(tmp_path):
+def test_the_trainer_trains_and_saves_checkpoints(tmp_path):
     model = tiny_lm()
     conf = TPOConfig(per_device_batch=1, global_batch=1, max_steps=2, save_steps=1, save_total_limit=5,
                      lr_llm=1e-2)
@@ -118,9 +131,8 @@ def test_make_trainer_trains_and_saves_checkpoints(tmp_path):
     def collate(items):
         return {k: torch.cat([it[k] for it in items]) for k in items[0]}
 
-    trainer = make_trainer("sft", model=model, args=training_arguments(conf, tmp_path, seed=0, disable_tqdm=True),
-                           dataset=data, collator=collate, module_keys=KEYS,
-                           lr_parts={"lr_llm": 1e-2, "lr_vision": 1e-2, "lr_projector": None})
+    trainer = WeightedSFTTrainer(model=model, args=training_arguments(conf, tmp_path, seed=0, disable_tqdm=True),
+                                 train_dataset=data, data_collator=collate, module_keys=KEYS)
     before = copy.deepcopy(model.state_dict())
     trainer.train()
     assert sorted(p.name for p in tmp_path.glob("checkpoint-*")) == ["checkpoint-1", "checkpoint-2"]
@@ -232,9 +244,8 @@ def test_sft_trainer_logs_each_span_loss(tmp_path):
     with torch.no_grad():
         want = span_nll_means(model(input_ids=item["input_ids"]).logits, item["labels"], item["span_ids"])
     conf = SFTConfig(per_device_batch=1, global_batch=1, max_steps=1, logging_steps=1, lr_llm=1e-3)
-    trainer = make_trainer("sft", model=model, args=training_arguments(conf, tmp_path, seed=0, disable_tqdm=True),
-                           dataset=[item], collator=lambda items: items[0], module_keys=KEYS,
-                           lr_parts={"lr_llm": 1e-3, "lr_vision": 1e-3, "lr_projector": None})
+    trainer = WeightedSFTTrainer(model=model, args=training_arguments(conf, tmp_path, seed=0, disable_tqdm=True),
+                                 train_dataset=[item], data_collator=lambda items: items[0], module_keys=KEYS)
     trainer.train()
     logged = next(e for e in trainer.state.log_history if "loss" in e)
     assert set(want) == {"reasoning", "meta_action", "trajectory", "other"}

@@ -66,18 +66,6 @@ class HFLoadedBackbone(LoadedBackbone):
     def render(self, messages: list[dict], *, add_generation_prompt: bool) -> str:
         return encoding.render(self.processor, messages, add_generation_prompt=add_generation_prompt)
 
-    def generate(self, items: list[Encoded], **generate_kwargs) -> list[str]:
-        """Continue each encoded prompt; returns the decoded new text (special tokens dropped)."""
-        import torch
-
-        batch = encoding.model_inputs(self.collate(items, padding_side="left"))
-        generate_kwargs.setdefault("max_new_tokens", 64)
-        generate_kwargs.setdefault("pad_token_id", self.pad_token_id)
-        with torch.no_grad():
-            out = self.model.generate(**batch, **generate_kwargs)
-        new = out[:, batch["input_ids"].shape[1]:]
-        return self.tokenizer.batch_decode(new, skip_special_tokens=True)
-
     def save(self, directory, *, dtype: str | None = None) -> None:
         """``save_pretrained`` of model and processor; ``dtype`` casts the saved weights (the model is not
         touched), then the backbone makes the files loadable by plain transformers (:meth:`HFBackbone.after_save`)."""

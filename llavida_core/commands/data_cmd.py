@@ -8,7 +8,6 @@ from pathlib import Path
 
 import typer
 
-from llavida_core.config import deep_merge, parse_sets
 from llavida_core.errors import UserError
 
 
@@ -30,6 +29,7 @@ def build_dataset_command(
 ):
     """Build NuScenes-TP records, metadata and evaluation GT from a nuScenes dataroot."""
     from llavida_core.cli import get_registry
+    from llavida_core.config import deep_merge, parse_sets
     from llavida_core.data.builder import build_dataset
 
     fields = _read_options(options_file) if options_file is not None else {}

@@ -24,7 +24,7 @@ from llavida_core.data.ego import CanPoses, ego_future, ego_history, mission_goa
 from llavida_core.data.meta_actions import meta_actions
 from llavida_core.data.npz import save_arrays, write_npz
 from llavida_core.data.nuscenes_reader import CAMERAS, NuScenesReader, SceneData
-from llavida_core.data.objects import _r, object_record, occupancy_boxes
+from llavida_core.data.objects import object_record, occupancy_boxes, rounded
 from llavida_core.data.options import BuildOptions
 from llavida_core.data.reasoning import (
     Annotator,
@@ -207,12 +207,12 @@ def _extract_records(sd: SceneData, reader: NuScenesReader, options: BuildOption
         records.append({
             "sample_token": kf.token, "scene_token": sd.token, "scene_name": sd.name, "split": sd.split,
             "timestamp": kf.timestamp,
-            "ego": {"speed_mps": _r(speed), "acceleration_mps2": _r(acc), "yaw_rate_radps": _r(yaw_rate),
-                    "heading_global_rad": _r(yaw_kf[i]), "mission_goal": goal, "state_source": source},
-            "ego_history": _r(hist), "ego_history_mask": _r(hist_mask, 1),
-            "ego_future": _r(fut), "ego_future_mask": _r(fut_mask, 1),
+            "ego": {"speed_mps": rounded(speed), "acceleration_mps2": rounded(acc), "yaw_rate_radps": rounded(yaw_rate),
+                    "heading_global_rad": rounded(yaw_kf[i]), "mission_goal": goal, "state_source": source},
+            "ego_history": rounded(hist), "ego_history_mask": rounded(hist_mask, 1),
+            "ego_future": rounded(fut), "ego_future_mask": rounded(fut_mask, 1),
             "meta_actions": per, "meta_actions_cumulative": cum, "meta_actions_mask": m_mask,
-            "key_object_radius_m": _r(selection_radius(speed, options.l0, options.kappa), 4),
+            "key_object_radius_m": rounded(selection_radius(speed, options.l0, options.kappa), 4),
             "objects": [object_record(o) for o in key],
             "cameras": {ch: kf.cameras[ch] for ch in CAMERAS},
         })

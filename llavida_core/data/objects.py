@@ -58,7 +58,7 @@ def gt_objects(scene: SceneData, index: int, *, all_categories: bool = False) ->
     return out
 
 
-def _r(values, nd: int = 6):
+def rounded(values, nd: int = 6):
     """Nested lists of floats rounded to ``nd`` decimals (``-0.0`` normalised), for byte-stable JSON."""
     a = np.asarray(values, dtype=np.float64)
     lst = a.tolist()
@@ -68,18 +68,18 @@ def _r(values, nd: int = 6):
         return [round(x, nd) + 0.0 for x in lst]
     if a.ndim == 2:
         return [[round(x, nd) + 0.0 for x in row] for row in lst]
-    return [_r(v, nd) for v in a]
+    return [rounded(v, nd) for v in a]
 
 
 def object_record(o: ObjectState) -> dict:
     """An :class:`ObjectState` as a record dict (DS/records schema)."""
     rec = {"track_id": o.track_id, "category": o.category, "cls": o.cls,
-           "position": _r(o.position_bev), "velocity": _r(o.velocity_bev), "yaw": _r(o.yaw_bev),
-           "size": _r(o.size_wlh), "history": _r(o.history_bev), "history_mask": _r(o.history_mask, 1),
-           "future": _r(o.future_bev) if o.future_bev is not None else None,
-           "future_mask": _r(o.future_mask, 1) if o.future_mask is not None else None}
+           "position": rounded(o.position_bev), "velocity": rounded(o.velocity_bev), "yaw": rounded(o.yaw_bev),
+           "size": rounded(o.size_wlh), "history": rounded(o.history_bev), "history_mask": rounded(o.history_mask, 1),
+           "future": rounded(o.future_bev) if o.future_bev is not None else None,
+           "future_mask": rounded(o.future_mask, 1) if o.future_mask is not None else None}
     if o.score != 1.0:
-        rec["score"] = _r(o.score, 4)
+        rec["score"] = rounded(o.score, 4)
     return rec
 
 

@@ -91,7 +91,7 @@ def markdown(out: dict, compare: dict[str, dict] | None = None, title: str = "Pl
 
 
 # ---------------------------------------------------------------- plots
-def _pyplot():
+def pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
@@ -100,13 +100,13 @@ def _pyplot():
     return plt
 
 
-def _save(fig, path: Path) -> None:
+def save_png(fig, path: Path) -> None:
     with atomic_open(path, "wb") as f:
         fig.savefig(f, format="png", dpi=110, metadata={"Software": None})
 
 
 def plot_horizons(out: dict, path: Path, compare: dict[str, dict] | None = None, name: str = "model") -> None:
-    plt = _pyplot()
+    plt = pyplot()
     protocols = [p for p in PROTOCOLS if p in out]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     x = np.arange(len(HORIZONS))
@@ -131,7 +131,7 @@ def plot_horizons(out: dict, path: Path, compare: dict[str, dict] | None = None,
     axes[0].legend(fontsize=8)
     fig.suptitle("L2 and collision per horizon")
     fig.tight_layout()
-    _save(fig, path)
+    save_png(fig, path)
     plt.close(fig)
 
 
@@ -152,7 +152,7 @@ def worst_samples(evaluation, k: int = 4) -> list[int]:
 
 
 def plot_worst_bev(evaluation, gt: GroundTruth, path: Path, k: int = 4) -> list[int]:
-    plt = _pyplot()
+    plt = pyplot()
     picks = worst_samples(evaluation, k)
     fig, axes = plt.subplots(1, len(picks), figsize=(3.6 * len(picks), 4.2), squeeze=False)
     edge = CELL0_CENTRE - RESOLUTION / 2
@@ -181,7 +181,7 @@ def plot_worst_bev(evaluation, gt: GroundTruth, path: Path, k: int = 4) -> list[
     axes[0][0].legend(fontsize=8, loc="lower right")
     fig.suptitle("Worst samples by mean L2 (BEV; grey: occupancy of the six future steps)")
     fig.tight_layout()
-    _save(fig, path)
+    save_png(fig, path)
     plt.close(fig)
     return picks
 
@@ -231,7 +231,7 @@ def plot_worst_front(evaluation, gt: GroundTruth, picks: list[int], dataset, spl
         records = _dataset_records(dataset, split, tokens)
     except UserError as err:
         return f"no camera view: {err}"
-    plt = _pyplot()
+    plt = pyplot()
     drawn = []
     for j in picks:
         token = gt.tokens[int(evaluation.gt_index[j])]
@@ -256,7 +256,7 @@ def plot_worst_front(evaluation, gt: GroundTruth, picks: list[int], dataset, spl
         ax.set_title(f"{token[:8]}… (GT red, prediction green)", fontsize=9)
         ax.axis("off")
     fig.tight_layout()
-    _save(fig, path)
+    save_png(fig, path)
     plt.close(fig)
     return None
 

@@ -12,9 +12,11 @@ Layout of a batch. The cached prefix is shared, so padding goes *between* prefix
 Positions are computed over that whole row with its mask (pads skipped), exactly as ``generate`` computes
 them for a left-padded row, so each row sees the positions it would see alone:
 
-* 1-D rope (LLaMA-3, Qwen3 in InternVL): ``cumsum(mask) - 1``;
+* 1-D rope (LLaMA-3, Qwen3 in InternVL): ``cumsum(mask) - 1`` (:class:`Positions`, the default);
 * Qwen2.5-VL's 3-D mrope: the model's own public ``get_rope_index`` over the whole row (prefix + images);
-  decode tokens continue at ``text index + rope delta`` on all three axes, as in ``generate``.
+  decode tokens continue at ``text index + rope delta`` on all three axes, as in ``generate``. The backbone
+  supplies it (``LoadedBackbone.positions()``, :mod:`llavida_core.backbones.positions`): nothing here knows a
+  model family.
 
 The prefix is the text before the first image token (chat-template start, system prompt, and with the
 ``schema_first`` layout the whole constant instruction), so the vision tower only ever runs on the suffix.
@@ -102,29 +104,17 @@ def common_prefix_length(rows: list, limit: int) -> int:
 
 # ---------------------------------------------------------------- positions
 class Positions:
-    """Position ids of a backbone: 1-D, or Qwen2-VL-style 3-D mrope when the model has ``get_rope_index``.
-    The default of :meth:`LoadedBackbone.positions <llavida_core.backbone.LoadedBackbone.positions>`; a family
-    with another position scheme returns its own object with ``prompt`` and ``step``."""
+    """1-D position ids (``cumsum(mask) - 1``): the default of :meth:`LoadedBackbone.positions
+    <llavida_core.backbone.LoadedBackbone.positions>`. A family with another scheme returns its own object with
+    ``prompt`` and ``step`` (Qwen2.5-VL: :class:`llavida_core.backbones.positions.RopeIndexPositions`)."""
 
-    def __init__(self, model):
-        inner = getattr(model, "model", None)
-        self.rope_index = getattr(inner, "get_rope_index", None)
+    def __init__(self, model=None):
+        self.model = model
 
     def prompt(self, full_ids, full_mask, batch: dict):
-        """``(positions, delta)`` for whole rows; positions (B, L) or (3, B, L), delta (B, 1)."""
+        """``(positions, delta)`` for whole rows; positions (B, L) (or (3, B, L) in a subclass), delta (B, 1)."""
         import torch
 
-        if self.rope_index is not None and batch.get("image_grid_thw") is not None \
-                and batch.get("mm_token_type_ids") is not None:
-            mm = batch["mm_token_type_ids"]
-            full_mm = torch.cat([torch.zeros(mm.shape[0], full_ids.shape[1] - mm.shape[1], dtype=mm.dtype,
-                                             device=mm.device), mm], dim=1)
-            pos, delta = self.rope_index(full_ids, mm_token_type_ids=full_mm,
-                                         image_grid_thw=batch.get("image_grid_thw"),
-                                         video_grid_thw=batch.get("video_grid_thw"),
-                                         second_per_grid_ts=batch.get("second_per_grid_ts"),
-                                         attention_mask=full_mask)
-            return pos, delta.to(full_ids.device).reshape(-1, 1)
         pos = (full_mask.long().cumsum(-1) - 1).clamp(min=0)
         return pos, torch.zeros(full_ids.shape[0], 1, dtype=torch.long, device=full_ids.device)
 

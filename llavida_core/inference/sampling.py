@@ -1,9 +1,9 @@
-"""Shared-prefix sampling for TPO: prefill each prompt once, expand its KV cache K ways.
+"""Batched answers through the one engine: sampled (TPO pairs, GRPO roll-outs) and greedy (eval, SFT checkpoint
+selection, TPO's greedy y-).
 
 ``generate(num_return_sequences=K)`` repeats every prompt K times before the prefill, so the vision tower
-and the whole prompt run K times. :func:`sample_answers` here is a drop-in for
-:func:`llavida_core.training.sampling.sample_answers` (same signature, seeding and output) that runs the
-prompt once and copies its cache to K rows; the K continuations then decode together exactly as in
+and the whole prompt run K times. :func:`sample_answers` seeds as that would
+(``seed * 1_000_003 + batch index`` per batch) but runs the prompt once and copies its cache to K rows; the K continuations then decode together exactly as in
 ``generate`` (one ``multinomial`` call over all rows per step), so in float64 with the same seed it returns
 the same samples. In float32 the prefill's rounding differs by ~1e-7 from ``generate``'s, which can flip a
 rare near-tie token: the same distribution, not bit-identical samples.
@@ -16,13 +16,13 @@ from collections.abc import Iterable
 from llavida_core.inference.engine import PrefixCache, decode_texts, generate
 
 
-def _tqdm(iterable, **kwargs):
+def progress(iterable, **kwargs):
     from tqdm.auto import tqdm
 
     return tqdm(iterable, disable=None, **kwargs)
 
 
-def _batches(n: int, size: int) -> Iterable[tuple[int, range]]:
+def batches(n: int, size: int) -> Iterable[tuple[int, range]]:
     for b, start in enumerate(range(0, n, size)):
         yield b, range(start, min(n, start + size))
 
@@ -37,7 +37,7 @@ def _my_batches(n: int, size: int, shard: tuple[int, int]) -> list[tuple[int, ra
     """The batches of ``shard = (rank, world)``: every world-th one, so the batches (and their seeds) are
     the one-process batches whatever the number of processes."""
     rank, world = shard
-    return [(b, idx) for b, idx in _batches(n, size) if b % world == rank]
+    return [(b, idx) for b, idx in batches(n, size) if b % world == rank]
 
 
 def sample_answers(loaded, encoded_prompts: list, k: int, temperature: float, max_new_tokens: int, seed: int,
@@ -54,7 +54,7 @@ def sample_answers(loaded, encoded_prompts: list, k: int, temperature: float, ma
 
     cache = _prefix_cache(loaded, prefix_cache)
     out: list = [None] * len(encoded_prompts)
-    for b, idx in _tqdm(_my_batches(len(encoded_prompts), batch_size, shard), desc=desc, unit="batch"):
+    for b, idx in progress(_my_batches(len(encoded_prompts), batch_size, shard), desc=desc, unit="batch"):
         torch.manual_seed(seed * 1_000_003 + b)
         gen = generate(loaded, [encoded_prompts[i] for i in idx], max_new_tokens=max_new_tokens, do_sample=True,
                        temperature=temperature, top_p=top_p, expand=k, prefix_cache=cache)
@@ -71,7 +71,7 @@ def greedy_answers(loaded, encoded_prompts: list, max_new_tokens: int, *, batch_
     ``shard`` as in :func:`sample_answers`."""
     cache = _prefix_cache(loaded, prefix_cache)
     out: list = [None] * len(encoded_prompts)
-    for _, idx in _tqdm(_my_batches(len(encoded_prompts), batch_size, shard), desc=desc, unit="batch"):
+    for _, idx in progress(_my_batches(len(encoded_prompts), batch_size, shard), desc=desc, unit="batch"):
         gen = generate(loaded, [encoded_prompts[i] for i in idx], max_new_tokens=max_new_tokens, prefix_cache=cache)
         for i, text in zip(idx, decode_texts(loaded, gen.tokens)):
             out[i] = prefix + text

@@ -30,7 +30,8 @@ def subset_gt(gt, tokens: list[str]):
 
 
 def predict_stage(rt, stage: str, samples, work: Path) -> dict[str, str]:
-    from llavida_core.training.sampling import encode_prompts, greedy_answers
+    from llavida_core.inference.sampling import greedy_answers
+    from llavida_core.training.sampling import encode_prompts
 
     cfg = rt.config.eval
     loaded = rt.load_stage_model(stage)

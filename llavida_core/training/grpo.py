@@ -111,13 +111,10 @@ def run_grpo(ctx) -> None:
     rollout = Rollout(policy, prompts, encoded, rt.targets("train", prompts, reward), reward, g, cfg.seed, counter)
     trainer_dir = work / "trainer"
     args = trl_seam.training_arguments(g, trainer_dir, seed=cfg.seed)
-    trainer = trl_seam.make_trainer(
-        "grpo", model=policy.model, args=args, dataset=list(range(len(prompts))),
-        collator=_IndexCollator(), module_keys=rt.backbone.module_keys, processor=policy.processor,
-        callbacks=rt.callbacks("grpo"),
-        lr_parts={"lr_llm": g.lr_llm, "lr_vision": g.lr_vision, "lr_projector": g.lr_projector},
-        grpo={"beta": g.beta, "clip_eps": g.clip_eps, "iterations": g.iterations, "rollout": rollout,
-              "reference": reference})
+    trainer = trl_seam.OnlineGRPOTrainer(
+        model=policy.model, args=args, train_dataset=list(range(len(prompts))), data_collator=_IndexCollator(),
+        processing_class=policy.processor, callbacks=rt.callbacks("grpo"), module_keys=rt.backbone.module_keys,
+        rollout=rollout, reference=reference)
     done = rt.train_and_save(trainer, trainer_dir, policy, "grpo", {"reference": "sft/model"})
     if done is None:
         return

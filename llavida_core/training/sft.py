@@ -95,7 +95,8 @@ def val_score(reward, samples, answers) -> dict:
 
 def select_checkpoint(ctx, backbone, cands: list[Path], *, val_samples, lora: bool, base_dir, reward,
                       options) -> dict:
-    from llavida_core.training.sampling import encode_prompts, greedy_answers
+    from llavida_core.inference.sampling import greedy_answers
+    from llavida_core.training.sampling import encode_prompts
 
     cfg = ctx.config
     if cfg.sft.select == "last" or not val_samples:
@@ -138,11 +139,10 @@ def run_sft(ctx) -> None:
     data = EncodedDataset(train, lambda s: encode_sample(loaded, s), cache=len(train) <= 20000)
     trainer_dir = work / "trainer"
     args = trl_seam.training_arguments(cfg.sft, trainer_dir, seed=cfg.seed)
-    trainer = trl_seam.make_trainer(
-        "sft", model=loaded.model, args=args, dataset=data, collator=SFTCollator(loaded, cfg.sft.lambda_weight,
-                                                                               counter),
-        module_keys=backbone.module_keys, processor=loaded.processor, callbacks=rt.callbacks("sft"),
-        lr_parts={"lr_llm": cfg.sft.lr_llm, "lr_vision": cfg.sft.lr_vision, "lr_projector": cfg.sft.lr_projector})
+    trainer = trl_seam.WeightedSFTTrainer(
+        model=loaded.model, args=args, train_dataset=data, data_collator=SFTCollator(loaded, cfg.sft.lambda_weight,
+                                                                                    counter),
+        processing_class=loaded.processor, callbacks=rt.callbacks("sft"), module_keys=backbone.module_keys)
     t0 = time.perf_counter()
     result, resume = trl_seam.train(trainer, trainer_dir)
     seconds = time.perf_counter() - t0

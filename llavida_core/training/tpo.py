@@ -111,14 +111,14 @@ def reference_logps(ref, items: list[dict], batch_size: int = 4) -> list[tuple[f
     """log π_ref(y+|x), log π_ref(y-|x) per pair, from the explicitly loaded reference model."""
     import torch
 
-    from llavida_core.inference.sampling import _tqdm
+    from llavida_core.inference.sampling import progress
     from llavida_core.training.loss import sequence_logps
 
     collate = PairCollator(ref, with_ref=False)
     out: list[tuple[float, float]] = []
     ref.model.eval()
     device = next(ref.model.parameters()).device
-    for start in _tqdm(range(0, len(items), batch_size), desc="reference log-probs", unit="batch"):
+    for start in progress(range(0, len(items), batch_size), desc="reference log-probs", unit="batch"):
         chunk = items[start:start + batch_size]
         batch = collate(chunk)
         labels = batch["labels"]
@@ -165,11 +165,10 @@ def run_tpo(ctx) -> None:
     counter = TokenCounter()
     trainer_dir = work / "trainer"
     args = trl_seam.training_arguments(cfg.tpo, trainer_dir, seed=cfg.seed)
-    trainer = trl_seam.make_trainer(
-        "dpo", model=policy.model, args=args, dataset=EncodedDataset(items, lambda x: x, cache=False),
-        collator=PairCollator(policy, counter), module_keys=rt.backbone.module_keys, processor=policy.processor,
-        callbacks=rt.callbacks("tpo"), beta=cfg.tpo.beta, rpo_alpha=cfg.tpo.rpo_alpha,
-        lr_parts={"lr_llm": cfg.tpo.lr_llm, "lr_vision": cfg.tpo.lr_vision, "lr_projector": cfg.tpo.lr_projector})
+    trainer = trl_seam.PairwiseDPOTrainer(
+        model=policy.model, args=args, train_dataset=EncodedDataset(items, lambda x: x, cache=False),
+        data_collator=PairCollator(policy, counter), processing_class=policy.processor,
+        callbacks=rt.callbacks("tpo"), module_keys=rt.backbone.module_keys)
     done = rt.train_and_save(trainer, trainer_dir, policy, "tpo", {"reference": "sft/model"})
     if done is None:
         return

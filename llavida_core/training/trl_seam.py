@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import math
 import re
-from typing import Any, ClassVar
+from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from transformers import Trainer, TrainerCallback, TrainingArguments
@@ -58,8 +59,38 @@ def grad_accum_steps(global_batch: int, per_device_batch: int, processes: int) -
     return global_batch // per_step
 
 
-def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None = None) -> TrainingArguments:
-    """TrainingArguments from a :class:`llavida_core.config.TrainCommon`; bf16 only where the GPU has it."""
+@dataclass
+class LlavidaArguments(TrainingArguments):
+    """``TrainingArguments`` plus what our trainers read (trl's shape: its DPOConfig / GRPOConfig are such
+    subclasses): the learning rates of the vision tower and the projector beside ``learning_rate`` (the LLM's)."""
+
+    lr_vision: float = field(default=0.0, metadata={"help": "learning rate of the vision tower"})
+    lr_projector: float | None = field(default=None, metadata={"help": "of the projector; None = learning_rate"})
+
+
+@dataclass
+class TPOArguments(LlavidaArguments):
+    beta: float = field(default=0.1, metadata={"help": "DPO temperature β"})
+    rpo_alpha: float = field(default=0.0, metadata={"help": "opt-in SFT term on y+ (trl's rpo_alpha); 0 = the paper"})
+
+
+@dataclass
+class GRPOArguments(LlavidaArguments):
+    beta: float = field(default=0.04, metadata={"help": "KL weight to the reference"})
+    clip_eps: float = field(default=0.2, metadata={"help": "ratio clip ε"})
+    iterations: int = field(default=1, metadata={"help": "μ: optimizer steps per sampled batch"})
+
+
+def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None = None) -> LlavidaArguments:
+    """The arguments of the stage whose config ``cfg`` is (:class:`llavida_core.config.SFTConfig`,
+    ``TPOConfig``, ``GRPOConfig``); bf16 only where the GPU has it."""
+    from llavida_core.config import GRPOConfig, TPOConfig
+
+    cls, extra = LlavidaArguments, {}
+    if isinstance(cfg, TPOConfig):
+        cls, extra = TPOArguments, {"beta": cfg.beta, "rpo_alpha": cfg.rpo_alpha}
+    elif isinstance(cfg, GRPOConfig):
+        cls, extra = GRPOArguments, {"beta": cfg.beta, "clip_eps": cfg.clip_eps, "iterations": cfg.iterations}
     cuda = torch.cuda.is_available()
     bf16 = bf16_supported() if cfg.bf16 == "auto" else bool(cfg.bf16)
     checkpointing = gradient_checkpointing(cfg, cuda=cuda)
@@ -70,8 +101,10 @@ def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None 
         kwargs["activation_checkpointing_kwargs"] = {"use_reentrant": False}
     if cfg.max_steps is not None:
         kwargs["max_steps"] = cfg.max_steps
-    return TrainingArguments(
+    return cls(
         output_dir=str(output_dir),
+        lr_vision=cfg.lr_vision,
+        lr_projector=cfg.lr_projector,
         per_device_train_batch_size=cfg.per_device_batch,
         gradient_accumulation_steps=grad_accum_steps(cfg.global_batch, cfg.per_device_batch, world()),
         num_train_epochs=float(cfg.epochs),
@@ -96,6 +129,7 @@ def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None 
         ddp_find_unused_parameters=False,
         average_tokens_across_devices=False,  # we gather Σw ourselves (get_batch_samples)
         disable_tqdm=disable_tqdm,
+        **extra,
         **kwargs,
     )
 
@@ -144,16 +178,19 @@ def check_finite(loss, stage: str, step: int) -> None:
 
 
 class _GroupedOptimizerMixin:
-    """``create_optimizer`` with one learning rate per module part (the paper's LLM / vision rates)."""
+    """``create_optimizer`` with one learning rate per module part (the paper's LLM / vision rates, from
+    :class:`LlavidaArguments`); ``module_keys`` (the backbone's) says which parameter is which part."""
 
-    module_keys = None
-    lr_parts: ClassVar[dict] = {}
+    def __init__(self, *args, module_keys, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.module_keys = module_keys
 
     def create_optimizer(self, model=None):
         if self.optimizer is None:
             opt_model = self.model if model is None else model
             groups = parameter_groups(opt_model, self.module_keys, weight_decay=self.args.weight_decay,
-                                      **self.lr_parts)
+                                      lr_llm=self.args.learning_rate, lr_vision=self.args.lr_vision,
+                                      lr_projector=self.args.lr_projector)
             self.optimizer = torch.optim.AdamW(groups, betas=(self.args.adam_beta1, self.args.adam_beta2),
                                                eps=self.args.adam_epsilon)
         return self.optimizer
@@ -163,6 +200,10 @@ class WeightedSFTTrainer(_GroupedOptimizerMixin, Trainer):
     """Σ w·nll / Σ w over the global batch. Batches carry ``labels`` and ``loss_weights`` (unshifted)."""
 
     loss_is_scaled_for_ga = True  # compute_loss divides by the Σw of the whole accumulated global batch
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._span_stats: dict = {}
 
     def get_batch_samples(self, epoch_iterator, num_batches, device):
         batches = []
@@ -201,8 +242,6 @@ class WeightedSFTTrainer(_GroupedOptimizerMixin, Trainer):
             check_finite(loss, "SFT", self.state.global_step)
         return (loss, outputs) if return_outputs else loss
 
-    _span_stats: ClassVar[dict] = {}  # replaced per instance by make_trainer
-
     def log(self, logs, start_time=None):
         """Adds the mean nll per answer token of each span since the last log (``loss_reasoning``,
         ``loss_meta_action``, ``loss_trajectory``, ``loss_other``) beside the weighted loss."""
@@ -216,8 +255,10 @@ class PairwiseDPOTrainer(_GroupedOptimizerMixin, Trainer):
     """TPO: batches hold chosen rows then rejected rows, and ``ref_logps`` (B, 2) from the reference."""
 
     loss_is_scaled_for_ga = False  # a mean over pairs; the Trainer divides by the accumulation steps
-    beta: float = 0.1
-    rpo_alpha: float = 0.0  # opt-in SFT term on y+ (trl's rpo_alpha); 0 = the paper's loss
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._pair_stats: list = []
 
     def compute_loss(self, model, inputs, return_outputs=False, num_items_in_batch=None):
         inputs = dict(inputs)
@@ -229,17 +270,15 @@ class PairwiseDPOTrainer(_GroupedOptimizerMixin, Trainer):
         logps = sequence_logps(outputs.logits, labels)
         n = ref.shape[0]
         ref = ref.to(logps.device, logps.dtype)
-        losses = dpo_loss(logps[:n], logps[n:], ref[:, 0], ref[:, 1], self.beta)
+        losses = dpo_loss(logps[:n], logps[n:], ref[:, 0], ref[:, 1], self.args.beta)
         loss = losses.mean()
-        if self.rpo_alpha:
-            loss = loss + self.rpo_alpha * chosen_nll(logps[:n], labels[:n])
+        if self.args.rpo_alpha:
+            loss = loss + self.args.rpo_alpha * chosen_nll(logps[:n], labels[:n])
         if model.training:
             check_finite(loss, "TPO", self.state.global_step)
             margin = ((logps[:n] - logps[n:]) - (ref[:, 0] - ref[:, 1])).detach()
             self._pair_stats.append((float((margin > 0).float().mean()), float(margin.mean())))
         return (loss, outputs) if return_outputs else loss
-
-    _pair_stats: ClassVar[list] = []  # replaced per instance by make_trainer
 
     def log(self, logs, start_time=None):
         if self._pair_stats and "loss" in logs:
@@ -278,19 +317,18 @@ class OnlineGRPOTrainer(_GroupedOptimizerMixin, Trainer):
     a rollout is kept for μ steps and its sampling-time log-probs make the ratio of the clipped objective."""
 
     loss_is_scaled_for_ga = False  # a mean over answers; the Trainer divides by the accumulation steps
-    beta: float = 0.04
-    clip_eps: float = 0.2
-    iterations: int = 1
-    rollout = None
-    reference = None
-    _cache: ClassVar[dict] = {}  # replaced per instance by make_trainer
-    _stats: ClassVar[list] = []
+
+    def __init__(self, *args, rollout, reference=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.rollout, self.reference = rollout, reference
+        self._cache: dict = {}
+        self._stats: list = []
 
     def _get_train_sampler(self, train_dataset=None):
-        if self.iterations == 1:
+        if self.args.iterations == 1:
             return super()._get_train_sampler(train_dataset)
         chunk = self.args.per_device_train_batch_size * self.args.gradient_accumulation_steps * self.args.world_size
-        return RepeatChunks(len(train_dataset or self.train_dataset), chunk, self.iterations, self.args.seed)
+        return RepeatChunks(len(train_dataset or self.train_dataset), chunk, self.args.iterations, self.args.seed)
 
     def _token_logps(self, model, batch):
         inputs = {k: v for k, v in batch.items() if k not in ("labels", "span_ids", "loss_weights")}
@@ -301,16 +339,16 @@ class OnlineGRPOTrainer(_GroupedOptimizerMixin, Trainer):
         if key in self._cache:
             data = self._cache[key]
             data["uses"] += 1
-            if data["uses"] >= self.iterations:
+            if data["uses"] >= self.args.iterations:
                 del self._cache[key]
             return data
         data = self.rollout(indices, self.state.global_step)
         data["batch"] = {k: (v.to(device) if hasattr(v, "to") else v) for k, v in data["batch"].items()}
         with torch.no_grad():
-            if self.beta:
+            if self.args.beta:
                 self.reference.to(device)
                 data["ref"] = self._token_logps(self.reference, data["batch"])[0]
-            if self.iterations > 1:
+            if self.args.iterations > 1:
                 data["old"] = self._token_logps(model, data["batch"])[0]
                 data["uses"] = 1
                 self._cache[key] = data
@@ -322,8 +360,8 @@ class OnlineGRPOTrainer(_GroupedOptimizerMixin, Trainer):
         logps, mask = self._token_logps(model, data["batch"])
         old = data.get("old", logps.detach())
         ref = data.get("ref", logps.detach())
-        loss, stats = grpo_loss(logps, old, ref, mask, data["advantages"].to(device), beta=self.beta,
-                                clip_eps=self.clip_eps)
+        loss, stats = grpo_loss(logps, old, ref, mask, data["advantages"].to(device), beta=self.args.beta,
+                                clip_eps=self.args.clip_eps)
         if model.training:
             check_finite(loss, "GRPO", self.state.global_step)
             if data.get("uses", 1) == 1:  # the rollout's own numbers once, not again on its reuses
@@ -352,29 +390,6 @@ class StopAfterSteps(TrainerCallback):
     def on_save(self, args, state, control, **kwargs):
         if state.global_step >= self.n:
             raise self.exc(f"stopped after step {state.global_step}")
-
-
-def make_trainer(kind: str, *, model, args: TrainingArguments, dataset, collator, module_keys, lr_parts: dict,
-                 processor=None, callbacks=(), beta: float = 0.1, rpo_alpha: float = 0.0, grpo: dict | None = None
-                 ) -> Trainer:
-    """``kind``: ``sft``, ``dpo`` (TPO: ``beta``, ``rpo_alpha``) or ``grpo`` (``grpo``: beta, clip_eps,
-    iterations, rollout, reference)."""
-    cls = {"sft": WeightedSFTTrainer, "dpo": PairwiseDPOTrainer, "grpo": OnlineGRPOTrainer}[kind]
-    trainer = cls(model=model, args=args, train_dataset=dataset, data_collator=collator,
-                  processing_class=processor, callbacks=list(callbacks))
-    trainer.module_keys = module_keys
-    trainer.lr_parts = dict(lr_parts)
-    if kind == "sft":
-        trainer._span_stats = {}
-    if kind == "dpo":
-        trainer.beta = beta
-        trainer.rpo_alpha = rpo_alpha
-        trainer._pair_stats = []
-    if kind == "grpo":
-        for key, value in (grpo or {}).items():
-            setattr(trainer, key, value)
-        trainer._cache, trainer._stats = {}, []
-    return trainer
 
 
 def restore_weights(model, checkpoint) -> None:

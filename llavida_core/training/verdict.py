@@ -59,9 +59,9 @@ def verdict_lines(scored: dict[str, dict], baselines: dict[str, dict], titles: d
 
 def plot_l2(scored: dict[str, dict], baselines: dict[str, dict], titles: dict[str, str], path: Path) -> None:
     """L2 at 1/2/3 s per method, one panel per protocol (stages solid, baselines dashed)."""
-    from llavida_core.evaluation.report import _pyplot, _save
+    from llavida_core.evaluation.report import pyplot, save_png
 
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=False)
     x = np.arange(1, len(HORIZONS) + 1)
     runs = [(titles.get(s, s), o, "-o") for s, o in scored.items()]
@@ -80,5 +80,5 @@ def plot_l2(scored: dict[str, dict], baselines: dict[str, dict], titles: dict[st
     axes[0].legend(fontsize=8)
     fig.suptitle("L2 per horizon (unparsed answers scored as standing still)")
     fig.tight_layout()
-    _save(fig, path)
+    save_png(fig, path)
     plt.close(fig)

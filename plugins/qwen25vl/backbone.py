@@ -23,7 +23,7 @@ code calling the processor directly see the same token counts.
 from __future__ import annotations
 
 from llavida_core.backbone import BackboneOptions, ModuleKeys
-from llavida_core.backbones.base import HFBackbone
+from llavida_core.backbones.base import HFBackbone, HFLoadedBackbone
 from llavida_core.backbones.pooling import resolve_tiler, tiler_token_budget
 from llavida_core.backbones.tokenizer import qwen2_tokenizer
 from llavida_core.template import ChatTemplate
@@ -110,6 +110,14 @@ PRESETS = {
 }
 
 
+class QwenLoaded(HFLoadedBackbone):
+    def positions(self):
+        """3-D mrope (the model's ``get_rope_index``) for the prefix-cached decoder."""
+        from llavida_core.backbones.positions import RopeIndexPositions
+
+        return RopeIndexPositions(self.model)
+
+
 class Qwen25VL(HFBackbone):
     name = "qwen25vl"
     checkpoint = "Qwen/Qwen2.5-VL-7B-Instruct"
@@ -120,6 +128,7 @@ class Qwen25VL(HFBackbone):
     chat_template = QwenChatTemplate()
     image_token = "<|image_pad|>"
     token_type_ids = True  # get_rope_index reads which positions are image tokens
+    loaded_class = QwenLoaded
     module_keys = ModuleKeys(
         vision=("model.visual.",),
         projector=("model.visual.merger.",),
