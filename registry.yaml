@@ -1,8 +1,9 @@
 # Manifest of the built-in plugins: which module provides what. tests/test_registry.py keeps it equal to the
 # entry points in pyproject.toml and to what each plugin registers, and each backbone's `defaults` equal to
 # what the code uses (the backbone's checkpoint id, its load options' dtype and tiler, the recipe's paper
-# learning rates in llavida_core/config.py). It is a description, read by nothing at run time: configure a run
-# with --config; choose plugins with LLAVIDA_LOAD_PLUGINS, --disable-plugin, LLAVIDA_PLUGIN_MODULES.
+# learning rates in llavida_core/config.py). It is a description, not configuration: configure a run with
+# --config; choose plugins with LLAVIDA_LOAD_PLUGINS, --disable-plugin, LLAVIDA_PLUGIN_MODULES. (The GPU
+# benchmarks read its module names to find the plugins in a checkout that is not installed.)
 plugins:
   core:
     module: llavida_plugins.builtin

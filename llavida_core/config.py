@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from llavida_core.data.options import BuildOptions
+from llavida_core.data.options import BuildOptions, nest_v1
 from llavida_core.errors import UserError
 
 STAGES = ("build", "sft", "pairs", "tpo", "grpo", "eval")
@@ -426,8 +426,6 @@ def resolve(*, file: str | Path | None = None, overrides: dict | None = None,
 def _nested(layer: dict) -> dict:
     """A layer with version 1's flat ``data.options`` prompt keys nested, so that a flat key in a user's file
     overrides the profile's nested one instead of clashing with it."""
-    from llavida_core.data.options import nest_v1
-
     options = (layer.get("data") or {}).get("options") if isinstance(layer.get("data"), dict) else None
     if not isinstance(options, dict):
         return layer
