@@ -33,6 +33,7 @@ dominate as they do at full size (each layer costs the same, so a prefill ratio 
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import platform
@@ -82,8 +83,9 @@ def import_llavida():
         spec.loader.exec_module(module)
 
 
+@functools.cache
 def registry():
-    """The plugin registry: the installed entry points, or (this checkout not installed, as on a bare GPU
+    """The plugin registry (loaded once): the installed entry points, or (this checkout not installed, as on a bare GPU
     machine) the built-in plugin modules that registry.yaml lists."""
     import yaml
 

@@ -100,7 +100,7 @@ class LoadedBackbone(abc.ABC):
         another scheme overrides this (Qwen2.5-VL: ``llavida_core.backbones.positions.RopeIndexPositions``)."""
         from llavida_core.inference.engine import Positions
 
-        return Positions(self.model)
+        return Positions()
 
     @abc.abstractmethod
     def encode(self, messages: list[dict], images: list, answer: str | None = None) -> Encoded:

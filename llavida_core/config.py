@@ -375,18 +375,19 @@ def validate(data: dict, source: str = "config") -> RunConfig:
         raise UserError(_error_line(err, source)) from None
 
 
-def load_yaml(path) -> dict:
+def load_yaml(path, what: str = "run config") -> dict:
+    """A YAML/JSON mapping from ``path`` (a run config, or ``build-dataset --options``); one-line errors."""
     import yaml
 
     path = Path(path)
     if not path.is_file():
-        raise UserError(f"config file not found: {path}")
+        raise UserError(f"{what} file not found: {path}")
     try:
         text = path.read_text(encoding="utf-8")
         # Aliases (*name) are refused: nine nested ones make a 426-byte file expand to gigabytes when the
-        # resolved config is written out. A run config never needs them.
+        # resolved config (or a dataset's metadata) is written out. A config never needs them.
         if any(isinstance(event, yaml.AliasEvent) for event in yaml.parse(text, Loader=yaml.SafeLoader)):
-            raise UserError(f"{path}: YAML aliases (*name) are not allowed in a run config")
+            raise UserError(f"{path}: YAML aliases (*name) are not allowed in a {what}")
         data = yaml.safe_load(text)
     except UnicodeDecodeError:
         raise UserError(f"{path}: not UTF-8 text") from None
@@ -395,7 +396,7 @@ def load_yaml(path) -> dict:
     if data is None:
         return {}
     if not isinstance(data, dict):
-        raise UserError(f"{path}: a run config must be a mapping, got {type(data).__name__}")
+        raise UserError(f"{path}: a {what} must be a mapping, got {type(data).__name__}")
     return data
 
 

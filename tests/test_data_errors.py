@@ -88,6 +88,9 @@ def test_bad_options(capsys, synth_root, tmp_path):  # noqa: F811
     assert code == 2 and str(bad) in _one_line(err) and "mapping" in err
     code, err = _build(capsys, synth_root, tmp_path / "DS", "--options", str(tmp_path / "none.yaml"))
     assert code == 2 and "none.yaml" in _one_line(err)
+    bad.write_text("a: &a [1, 2]\nperception_options: {x: [*a, *a]}\n")  # would expand into metadata.json
+    code, err = _build(capsys, synth_root, tmp_path / "DS", "--options", str(bad))
+    assert code == 2 and "YAML aliases" in _one_line(err)
     code, err = _build(capsys, synth_root, tmp_path / "DS", "--perception", "nosuch")
     assert code == 2 and "nosuch" in _one_line(err)
     assert not (tmp_path / "DS").exists()

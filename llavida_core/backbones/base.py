@@ -175,7 +175,7 @@ class HFBackbone(Backbone):
         """``quantization="nf4"``: the weights in 4 bits (bitsandbytes, for QLoRA; needs CUDA)."""
         options = self.parse_options(options)
         resolve_tiler(options.tiler)
-        self.template_for(options)  # a bad choice fails before anything loads
+        template = self.template_for(options)  # a bad choice fails before anything loads
         path, kwargs = resolve_source(source)  # before the heavy imports: a bad path fails in milliseconds
 
         import torch
@@ -208,7 +208,7 @@ class HFBackbone(Backbone):
         model.eval()
         processor = self.prepare_processor(processor, options)
         if options.template is not None:  # chosen explicitly: over the checkpoint's own
-            self._set_template(processor, self.template_for(options))
+            self._set_template(processor, template)
         return self.loaded_class(self, model, processor, options)
 
     def model_types(self) -> set[str]:

@@ -29,10 +29,10 @@ def build_dataset_command(
 ):
     """Build NuScenes-TP records, metadata and evaluation GT from a nuScenes dataroot."""
     from llavida_core.cli import get_registry
-    from llavida_core.config import deep_merge, parse_sets
+    from llavida_core.config import deep_merge, load_yaml, parse_sets
     from llavida_core.data.builder import build_dataset
 
-    fields = _read_options(options_file) if options_file is not None else {}
+    fields = load_yaml(options_file, "build options file") if options_file is not None else {}
     if perception is not None or detections is not None:
         name = perception or fields.get("perception", "gt")
         if detections is not None:
@@ -41,27 +41,13 @@ def build_dataset_command(
                                 "not both")
             name = f"{name}:{detections.resolve()}"
         fields["perception"] = name
-    options = build_options(deep_merge(fields, parse_sets(sets)), "option")
+    options = build_options(deep_merge(fields, parse_sets(sets)))
     summary = build_dataset(dataroot, version, output, split=split, options=options, overwrite=overwrite,
                             registry=get_registry(ctx), workers=workers)
     print(json.dumps(summary, indent=2))
 
 
-def _read_options(path: Path) -> dict:
-    import yaml
-
-    if not path.is_file():
-        raise UserError(f"--options file not found: {path}")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-    except (UnicodeDecodeError, yaml.YAMLError) as err:
-        raise UserError(f"{path}: not valid YAML/JSON ({str(err).splitlines()[0]})") from None
-    if not isinstance(data, dict):
-        raise UserError(f"{path}: build options must be a mapping, got {type(data).__name__}")
-    return data
-
-
-def build_options(fields: dict, source: str):
+def build_options(fields: dict):
     """``BuildOptions`` from a mapping; a bad key or value is one line naming it."""
     from pydantic import ValidationError
 
@@ -73,8 +59,8 @@ def build_options(fields: dict, source: str):
         first = err.errors()[0]
         where = ".".join(map(str, first["loc"])) or "(top level)"
         if first["type"] == "extra_forbidden":
-            raise UserError(f"{source} {where}: unknown build option") from None
-        raise UserError(f"{source} {where}: {first['msg']}") from None
+            raise UserError(f"option {where}: unknown build option") from None
+        raise UserError(f"option {where}: {first['msg']}") from None
 
 
 def export_gt_command(

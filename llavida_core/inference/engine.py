@@ -108,9 +108,6 @@ class Positions:
     <llavida_core.backbone.LoadedBackbone.positions>`. A family with another scheme returns its own object with
     ``prompt`` and ``step`` (Qwen2.5-VL: :class:`llavida_core.backbones.positions.RopeIndexPositions`)."""
 
-    def __init__(self, model=None):
-        self.model = model
-
     def prompt(self, full_ids, full_mask, batch: dict):
         """``(positions, delta)`` for whole rows; positions (B, L) (or (3, B, L) in a subclass), delta (B, 1)."""
         import torch

@@ -2,11 +2,11 @@
 selection, TPO's greedy y-).
 
 ``generate(num_return_sequences=K)`` repeats every prompt K times before the prefill, so the vision tower
-and the whole prompt run K times. :func:`sample_answers` seeds as that would
-(``seed * 1_000_003 + batch index`` per batch) but runs the prompt once and copies its cache to K rows; the K continuations then decode together exactly as in
-``generate`` (one ``multinomial`` call over all rows per step), so in float64 with the same seed it returns
-the same samples. In float32 the prefill's rounding differs by ~1e-7 from ``generate``'s, which can flip a
-rare near-tie token: the same distribution, not bit-identical samples.
+and the whole prompt run K times. :func:`sample_answers` seeds as that would (``seed * 1_000_003 + batch
+index`` per batch) but runs the prompt once and copies its cache to K rows; the K continuations then decode
+together exactly as in ``generate`` (one ``multinomial`` call over all rows per step), so in float64 with the
+same seed it returns the same samples. In float32 the prefill's rounding differs by ~1e-7 from
+``generate``'s, which can flip a rare near-tie token: the same distribution, not bit-identical samples.
 """
 
 from __future__ import annotations
