@@ -16,12 +16,15 @@ import abc
 from dataclasses import dataclass, field
 from typing import Annotated, Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict, WithJsonSchema
+from pydantic import BaseModel, ConfigDict, WithJsonSchema, field_validator
 
 from llavida_core.template import ChatTemplate
 from llavida_core.tiler import Tiler
 
 PRESETS = ("test", "tiny")
+# Weights are loaded and saved in a float dtype only: `int8` / `bool` casts destroyed every weight (an all-zero
+# lm_head) and the run went on.
+FLOAT_DTYPES = ("float32", "bfloat16", "float16", "float64")
 
 
 class BackboneOptions(BaseModel):
@@ -36,6 +39,14 @@ class BackboneOptions(BaseModel):
     # A registered chat template's name (looked up as the tiler is), or the template; None: the backbone's own.
     # It must write the same image placeholder as the backbone's (the processor expands that one).
     template: Annotated[str | ChatTemplate | None, WithJsonSchema({"type": ["string", "null"]})] = None
+
+    @field_validator("dtype", "save_dtype")
+    @classmethod
+    def _float_dtype(cls, value: str, info):
+        allowed = FLOAT_DTYPES + (("auto",) if info.field_name == "save_dtype" else ())
+        if value not in allowed:
+            raise ValueError(f"{value!r} is not one of {', '.join(allowed)}")
+        return value
 
 
 @dataclass(frozen=True)

@@ -11,12 +11,25 @@ from __future__ import annotations
 import copy
 import re
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from llavida_core.answer import MAX_COORD_M
+from llavida_core.bounds import (
+    MAX_BATCH,
+    MAX_GLOBAL_BATCH,
+    MAX_GROUP,
+    MAX_LR,
+    MAX_NEW_TOKENS,
+    MAX_SAMPLES,
+    MAX_SCENES,
+    MAX_SEED,
+    MAX_STEPS,
+    MAX_TOKENS,
+)
 from llavida_core.data.options import BuildOptions, nest_v1
-from llavida_core.errors import UserError
+from llavida_core.errors import UserError, brief_repr
 
 STAGES = ("build", "sft", "pairs", "tpo", "grpo", "eval")
 # What `llavida train` runs without --stages: the paper's recipe (GRPO is opt-in: --stages build,sft,grpo,eval).
@@ -32,10 +45,11 @@ class _Strict(BaseModel):
 class SyntheticConfig(_Strict):
     """The built-in synthetic nuScenes used when no ``dataroot`` is given."""
 
-    scenes: int = Field(10, ge=2)
-    density: int = Field(12, ge=0)  # agents near the ego per keyframe
-    image_size: tuple[int, int] = (320, 180)  # camera JPEG width, height
-    seed: int = 0
+    scenes: int = Field(10, ge=2, le=MAX_SCENES)
+    density: int = Field(12, ge=0, le=500)  # agents near the ego per keyframe (synth-nuscenes' bound)
+    # camera JPEG width, height (synth-nuscenes' bounds: 16x9 .. 1600x900)
+    image_size: tuple[Annotated[int, Field(ge=16, le=1600)], Annotated[int, Field(ge=9, le=900)]] = (320, 180)
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     render: Literal["all", "front"] = "all"  # front: only CAM_FRONT is drawn, the others are blank
 
 
@@ -57,8 +71,8 @@ class DataConfig(_Strict):
 
 
 class LoraConfig(_Strict):
-    r: int = Field(16, ge=1)
-    alpha: int = Field(32, ge=1)
+    r: int = Field(16, ge=1, le=4096)
+    alpha: int = Field(32, ge=1, le=65536)
     dropout: float = Field(0.05, ge=0, lt=1)
     target: str | None = None  # regex of module names; None = the backbone's ``module_keys.lora_target``
 
@@ -75,28 +89,29 @@ REPORTERS = Literal["azure_ml", "clearml", "codecarbon", "comet_ml", "dagshub", 
 class TrainCommon(_Strict):
     """What SFT and TPO share: optimisation, batching, checkpoints."""
 
-    lr_llm: float = Field(5e-7, gt=0)
-    lr_vision: float = Field(5e-8, ge=0)
-    lr_projector: float | None = Field(None, ge=0)  # None = lr_llm
+    lr_llm: float = Field(5e-7, gt=0, le=MAX_LR)
+    lr_vision: float = Field(5e-8, ge=0, le=MAX_LR)
+    lr_projector: float | None = Field(None, ge=0, le=MAX_LR)  # None = lr_llm
     lr_scheduler: LR_SCHEDULERS = "cosine"
     warmup_ratio: float = Field(0.03, ge=0, lt=1)
-    weight_decay: float = Field(0.0, ge=0)
-    max_grad_norm: float = Field(1.0, gt=0)
-    epochs: float = Field(3, gt=0)
-    max_steps: int | None = Field(None, ge=1)  # overrides epochs when set
-    per_device_batch: int = Field(1, ge=1)
+    weight_decay: float = Field(0.0, ge=0, le=1)
+    max_grad_norm: float = Field(1.0, gt=0, le=1e6)
+    epochs: float = Field(3, gt=0, le=10000)
+    max_steps: int | None = Field(None, ge=1, le=MAX_STEPS)  # overrides epochs when set
+    per_device_batch: int = Field(1, ge=1, le=MAX_BATCH)
     # The paper's effective batch (1 per device x 4 GPUs); gradient accumulation makes up the rest,
     # so the same config gives the same optimisation on 1 process or on 4.
-    global_batch: int = Field(4, ge=1)
+    global_batch: int = Field(4, ge=1, le=MAX_GLOBAL_BATCH)
     # qlora: LoRA on the --model checkpoint loaded in 4 bits (bitsandbytes NF4; SFT only, needs CUDA)
     finetune: Literal["full", "lora", "qlora"] = "full"
     lora: LoraConfig = LoraConfig()
     freeze_vision: bool = False
     freeze_projector: bool = False
-    max_length: int | None = Field(None, ge=16)  # tokens; a longer sample is dropped (never cut), and counted
-    save_steps: int = Field(500, ge=1)
-    save_total_limit: int = Field(3, ge=1)
-    logging_steps: int = Field(10, ge=1)
+    # tokens; a longer sample is dropped (never cut), and counted
+    max_length: int | None = Field(None, ge=16, le=MAX_TOKENS)
+    save_steps: int = Field(500, ge=1, le=MAX_STEPS)
+    save_total_limit: int = Field(3, ge=1, le=10000)
+    logging_steps: int = Field(10, ge=1, le=MAX_STEPS)
     bf16: Literal["auto", True, False] = "auto"  # auto: on where the hardware has it, off on CPU
     # auto: on for a full fine-tune on CUDA, off on CPU and for LoRA (trl_seam.gradient_checkpointing)
     gradient_checkpointing: Literal["auto", True, False] = "auto"
@@ -105,10 +120,11 @@ class TrainCommon(_Strict):
 
 
 class SFTConfig(TrainCommon):
-    lambda_weight: float = Field(1.2, ge=0)  # λ of L = L_reason + λ (L_traj + L_meta), paper §3.3
+    lambda_weight: float = Field(1.2, ge=0, le=1000)  # λ of L = L_reason + λ (L_traj + L_meta), paper §3.3
     # The TPO reference is "the best SFT checkpoint" (§3.4): by val L2 when a val split exists, else the last.
     select: Literal["val_l2", "last"] = "val_l2"
-    select_max_samples: int | None = Field(None, ge=1)  # val samples used to rank checkpoints; None = all
+    # val samples used to rank checkpoints; None = all
+    select_max_samples: int | None = Field(None, ge=1, le=MAX_SAMPLES)
     select_subset: Literal["first", "spread"] = "first"  # which select_max_samples (as eval.subset)
 
 
@@ -121,32 +137,32 @@ def _check_from_sft(cfg: TrainCommon, stage: str) -> None:
 
 
 class TPOConfig(TrainCommon):
-    lr_vision: float = Field(0.0, ge=0)
-    epochs: float = Field(1, gt=0)
+    lr_vision: float = Field(0.0, ge=0, le=MAX_LR)
+    epochs: float = Field(1, gt=0, le=10000)
     freeze_vision: bool = True
-    beta: float = Field(0.1, gt=0)
-    k: int = Field(16, ge=2)
-    temperature: float = Field(1.5, gt=0)
+    beta: float = Field(0.1, gt=0, le=100)
+    k: int = Field(16, ge=2, le=MAX_GROUP)
+    temperature: float = Field(1.5, gt=0, le=100)
     top_p: float = Field(1.0, gt=0, le=1)
-    max_new_tokens: int = Field(1024, ge=8)
-    sample_batch: int = Field(1, ge=1)  # prompts per generate call (each with k return sequences)
+    max_new_tokens: int = Field(1024, ge=8, le=MAX_NEW_TOKENS)
+    sample_batch: int = Field(1, ge=1, le=MAX_BATCH)  # prompts per generate call (each with k return sequences)
     reward: str = "l2"
     # "worst": an unparseable sample ranks worst and can be y- (issue / paper reading);
     # "skip": unparseable samples never enter a pair (a named variant, not the default).
     unparsed: Literal["worst", "skip"] = "worst"
     # Opt-in pair filter (not the paper's): a prompt whose y- is within this many metres of d of its y+ gives
     # no pair (drop reason "small_gap"); an unparsed y- counts as infinitely far. None = the paper's ranking.
-    min_gap_m: float | None = Field(None, ge=0)
+    min_gap_m: float | None = Field(None, ge=0, le=MAX_COORD_M)
     # y- of a pair: "worst" (the paper's: the sample farthest from the GT) or the opt-in "greedy" (the
     # reference's greedy answer, when the best sample beats it by min_gap_m or more: DPO then moves the answer
     # that is evaluated toward a better sample).
     rejected: Literal["worst", "greedy"] = "worst"
     # Opt-in SFT term on y+ (trl's rpo_alpha): loss = DPO + rpo_alpha * mean NLL per token of y+. 0 = the paper.
-    rpo_alpha: float = Field(0.0, ge=0)
-    max_prompts: int | None = Field(None, ge=1)  # cap on training prompts sampled; None = all
+    rpo_alpha: float = Field(0.0, ge=0, le=1000)
+    max_prompts: int | None = Field(None, ge=1, le=MAX_SAMPLES)  # cap on training prompts sampled; None = all
     # Word truncation applied to answers in training (the official code cut at 90); None = none.
     # Each pair is checked that its chosen trajectory survives it.
-    max_answer_words: int | None = Field(None, ge=1)
+    max_answer_words: int | None = Field(None, ge=1, le=MAX_TOKENS)
 
     @model_validator(mode="after")
     def _vision(self):
@@ -161,22 +177,22 @@ class GRPOConfig(TrainCommon):
     from the current policy, scores them with the run's ``rewards``, and takes the clipped policy-gradient
     step on the group-normalised advantages with a KL penalty (β) to the SFT reference."""
 
-    lr_vision: float = Field(0.0, ge=0)
-    epochs: float = Field(1, gt=0)
+    lr_vision: float = Field(0.0, ge=0, le=MAX_LR)
+    epochs: float = Field(1, gt=0, le=10000)
     freeze_vision: bool = True
-    group_size: int = Field(8, ge=2)  # G answers per prompt
-    beta: float = Field(0.04, ge=0)  # KL(π || π_ref) weight (k3 estimator per token); 0 = no reference
+    group_size: int = Field(8, ge=2, le=MAX_GROUP)  # G answers per prompt
+    beta: float = Field(0.04, ge=0, le=100)  # KL(π || π_ref) weight (k3 estimator per token); 0 = no reference
     clip_eps: float = Field(0.2, gt=0, lt=1)  # PPO clip of the ratio π / π_old
     # Optimizer steps per sampled batch (μ): 1 = on-policy (the ratio is 1, the clip inactive); more reuse a
     # batch's samples for μ steps, the clip keeping later steps near the sampling policy.
-    iterations: int = Field(1, ge=1)
-    temperature: float = Field(1.0, gt=0)
+    iterations: int = Field(1, ge=1, le=1000)
+    temperature: float = Field(1.0, gt=0, le=100)
     top_p: float = Field(1.0, gt=0, le=1)
-    max_new_tokens: int = Field(1024, ge=8)
-    max_prompts: int | None = Field(None, ge=1)  # cap on the training prompts used; None = all
+    max_new_tokens: int = Field(1024, ge=8, le=MAX_NEW_TOKENS)
+    max_prompts: int | None = Field(None, ge=1, le=MAX_SAMPLES)  # cap on the training prompts used; None = all
     # Reward of an answer the rewards cannot score (no trajectory): its group's lowest score minus this
     # (it ranks worst, as in TPO's pairs).
-    unparsed_penalty: float = Field(1.0, ge=0)
+    unparsed_penalty: float = Field(1.0, ge=0, le=1e6)
     # GRPO's group normalisation: advantages = (r - mean) / std (``std``) or r - mean (``none``, Dr. GRPO).
     scale_rewards: Literal["std", "none"] = "std"
 
@@ -195,15 +211,15 @@ class RewardTerm(_Strict):
     """One term of the composed reward: a registered reward plugin, its weight, its options."""
 
     name: str
-    weight: float = 1.0
+    weight: float = Field(1.0, ge=-1e6, le=1e6)
     options: dict[str, Any] = {}
 
 
 class EvalConfig(_Strict):
     split: Literal["val", "train"] = "val"
-    max_new_tokens: int = Field(1024, ge=8)
-    batch_size: int = Field(8, ge=1)
-    max_samples: int | None = Field(None, ge=1)
+    max_new_tokens: int = Field(1024, ge=8, le=MAX_NEW_TOKENS)
+    batch_size: int = Field(8, ge=1, le=MAX_BATCH)
+    max_samples: int | None = Field(None, ge=1, le=MAX_SAMPLES)
     # Which max_samples: the first N in record order (scene by scene), or N spread evenly over the split.
     subset: Literal["first", "spread"] = "first"
     baselines: list[str] = ["constant-velocity", "constant-velocity-yaw", "ego-mlp"]
@@ -222,7 +238,7 @@ class RunConfig(_Strict):
     preset: Literal["test", "tiny"] | None = None
     model: str | None = None
     backbone_options: dict[str, Any] = {}  # the backbone's load options (validated by the backbone)
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     data: DataConfig = DataConfig()
     sft: SFTConfig = SFTConfig()
     tpo: TPOConfig = TPOConfig()
@@ -346,7 +362,7 @@ def parse_sets(items, flag: str = "--set") -> dict:
         if not sep or not all(p.strip() for p in parts):
             raise UserError(f"{flag} {item!r}: expected KEY=VALUE with a dotted KEY, e.g. prompt.views=front")
         try:
-            value = yaml.safe_load(text) if text.strip() else ""
+            value = safe_yaml(text, f"{flag} {brief_repr(item)}", f"{flag} value") if text.strip() else ""
         except yaml.YAMLError:
             value = text
         if isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
@@ -375,6 +391,31 @@ def validate(data: dict, source: str = "config") -> RunConfig:
         raise UserError(_error_line(err, source)) from None
 
 
+# A config is a few kB (configs/demo.yaml: 3 kB). 10**6 keys (11 MB) took minutes to parse before pydantic
+# refused the first one (256 kB parse in about a second); nesting 10**5 deep overflowed the YAML composer's
+# recursion (a traceback).
+MAX_CONFIG_BYTES = 2**18
+MAX_CONFIG_DEPTH = 32
+
+
+def safe_yaml(text: str, where: str, what: str = "run config"):
+    """``yaml.safe_load`` of config text with its limits: no aliases, nesting at most ``MAX_CONFIG_DEPTH``
+    (checked on the parser's events, which do not recurse), libyaml's parser when it is installed."""
+    import yaml
+
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+    depth = 0
+    for event in yaml.parse(text, Loader=loader):
+        # Aliases (*name) are refused: nine nested ones make a 426-byte file expand to gigabytes when the
+        # resolved config (or a dataset's metadata) is written out. A config never needs them.
+        if isinstance(event, yaml.AliasEvent):
+            raise UserError(f"{where}: YAML aliases (*name) are not allowed in a {what}")
+        depth += isinstance(event, yaml.CollectionStartEvent) - isinstance(event, yaml.CollectionEndEvent)
+        if depth > MAX_CONFIG_DEPTH:
+            raise UserError(f"{where}: nested deeper than {MAX_CONFIG_DEPTH} levels (a {what} needs a few)")
+    return yaml.load(text, Loader=loader)
+
+
 def load_yaml(path, what: str = "run config") -> dict:
     """A YAML/JSON mapping from ``path`` (a run config, or ``build-dataset --options``); one-line errors."""
     import yaml
@@ -382,13 +423,11 @@ def load_yaml(path, what: str = "run config") -> dict:
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{what} file not found: {path}")
+    size = path.stat().st_size
+    if size > MAX_CONFIG_BYTES:
+        raise UserError(f"{path}: {size} bytes; a {what} is at most {MAX_CONFIG_BYTES} bytes")
     try:
-        text = path.read_text(encoding="utf-8")
-        # Aliases (*name) are refused: nine nested ones make a 426-byte file expand to gigabytes when the
-        # resolved config (or a dataset's metadata) is written out. A config never needs them.
-        if any(isinstance(event, yaml.AliasEvent) for event in yaml.parse(text, Loader=yaml.SafeLoader)):
-            raise UserError(f"{path}: YAML aliases (*name) are not allowed in a {what}")
-        data = yaml.safe_load(text)
+        data = safe_yaml(path.read_text(encoding="utf-8"), str(path), what)
     except UnicodeDecodeError:
         raise UserError(f"{path}: not UTF-8 text") from None
     except yaml.YAMLError as err:

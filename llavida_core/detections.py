@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from llavida_core.errors import UserError
+from llavida_core.guard import check_text
 
 # The nuScenes detection classes; they are also the short classes the prompts print.
 DETECTION_NAMES = ("car", "truck", "bus", "trailer", "construction_vehicle", "pedestrian", "motorcycle",
@@ -158,6 +159,7 @@ def parse_detection(obj, where: str, sample_token: str) -> Detection:
     attribute = obj.get("attribute_name", "")
     if not isinstance(attribute, str):
         raise UserError(f"{where}.attribute_name: expected a string, got {attribute!r}")
+    check_text(attribute, f"{where}.attribute_name")  # the one rule for text from a provider (llavida_core/guard.py)
     return Detection(
         sample_token=sample_token,
         translation_global=_numbers(obj["translation"], 3, f"{where}.translation"),
@@ -202,6 +204,8 @@ def load_submission(path: Path | str) -> Submission:
         raise UserError(f"{path}: not valid JSON ({err.msg} at line {err.lineno})") from None
     except UnicodeDecodeError:
         raise UserError(f"{path}: not a UTF-8 text file") from None
+    except RecursionError:  # the decoder recurses per level: [[[...]]] 10**6 deep was a traceback
+        raise UserError(f"{path}: not valid JSON (nested too deeply)") from None
     return parse_submission(data, path)
 
 

@@ -41,11 +41,21 @@ def register_rewards(register):
     """Register :class:`llavida_core.reward.Reward` objects (kind ``reward``)."""
 
 
-# kind -> hook name; the registry walks this table, so a new kind is one line here plus its hookspec.
+# kind -> hook name; the registry walks this table, so a new kind is one line here, one in KIND_TYPES, and its
+# hookspec.
 KIND_HOOKS = {
     "backbone": "register_backbones",
     "template": "register_templates",
     "tiler": "register_tilers",
     "perception": "register_perception",
     "reward": "register_rewards",
+}
+
+# kind -> "module:Class" every object registered as that kind must be an instance of (imported when checked).
+KIND_TYPES = {
+    "backbone": "llavida_core.backbone:Backbone",
+    "template": "llavida_core.template:ChatTemplate",
+    "tiler": "llavida_core.tiler:Tiler",
+    "perception": "llavida_core.perception:PerceptionProvider",
+    "reward": "llavida_core.reward:Reward",
 }

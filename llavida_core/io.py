@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import re
+import stat
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
@@ -32,17 +35,28 @@ def _reject_constant(name: str):
     raise DuplicateKeyError(f"{name} is not a JSON number")
 
 
+_DECODER = json.JSONDecoder(object_pairs_hook=_unique_keys, parse_constant=_reject_constant)
+
+
 def loads(text: str):
     """``json.loads`` that refuses duplicate keys and NaN / Infinity (not JSON; python writes them)."""
-    return json.loads(text, object_pairs_hook=_unique_keys, parse_constant=_reject_constant)
+    return _DECODER.decode(text)  # one decoder for every call: json.loads with hooks builds one per line
+
+
+# A write that fails for lack of space is the user's disk, not a bug: one line naming the file.
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
 
 
 @contextmanager
 def atomic_open(path, mode: str = "w", **kwargs):
-    """Write to a temporary file beside ``path`` and rename it into place on success."""
+    """Write to a temporary file beside ``path`` and rename it into place on success; on any failure the
+    temporary file is removed and ``path`` is left as it was."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as err:
+        raise UserError(f"cannot write {path}: {err.strerror}") from None
     os.close(fd)
     os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs get the usual permissions
     try:
@@ -51,9 +65,37 @@ def atomic_open(path, mode: str = "w", **kwargs):
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        Path(tmp).unlink(missing_ok=True)
+        if err.errno in _NO_SPACE:
+            raise UserError(f"cannot write {path}: {err.strerror} (nothing was written)") from None
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+_LOCK_TEXT = re.compile(r"pid \d+ on \S*\n?")
+
+
+def _open_lock(path: Path) -> int:
+    """The lock file's descriptor: never through a symlink, only a regular file with one name that is empty
+    or holds a llavida lock's text (a planted file is refused, never truncated)."""
+    flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_NONBLOCK | os.O_CLOEXEC
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, flags, 0o666)
+    except OSError as err:
+        if err.errno == errno.ELOOP:
+            raise UserError(f"lock {path} is a symbolic link; refusing to follow it (remove it)") from None
+        raise UserError(f"cannot write {path.parent}: {err.strerror}") from None
+    st = os.fstat(fd)
+    text = os.pread(fd, 256, 0) if stat.S_ISREG(st.st_mode) else b""
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink > 1 or \
+            (st.st_size and (st.st_size > 255 or not _LOCK_TEXT.fullmatch(text.decode("utf-8", "replace")))):
+        os.close(fd)
+        raise UserError(f"lock {path} exists and is not a llavida lock file; refusing to write it (remove it)")
+    return fd
 
 
 @contextmanager
@@ -68,11 +110,7 @@ def exclusive_lock(path, what: str, *, remove: bool = False):
     import socket
 
     path = Path(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        f = open(path, "a+", encoding="utf-8")
-    except OSError as err:
-        raise UserError(f"cannot write {path.parent}: {err.strerror}") from None
+    f = os.fdopen(_open_lock(path), "r+", encoding="utf-8")
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
@@ -94,6 +132,14 @@ def exclusive_lock(path, what: str, *, remove: bool = False):
         f.close()
 
 
+def dumps(obj, *, indent: int | None = None, where: str = "output") -> str:
+    """``json.dumps`` that refuses NaN and infinity (python would write ``NaN``, which is not JSON)."""
+    try:
+        return json.dumps(obj, indent=indent, allow_nan=False)
+    except ValueError:
+        raise ValueError(f"{where}: refusing to write a non-finite number into JSON") from None
+
+
 def write_text(path, text: str) -> None:
     with atomic_open(path, "w", encoding="utf-8") as f:
         f.write(text)
@@ -101,11 +147,7 @@ def write_text(path, text: str) -> None:
 
 def write_json(path, obj, *, indent: int | None = 2) -> None:
     """Atomic JSON; a NaN or an infinity is an error (python would write ``NaN``, which is not JSON)."""
-    try:
-        text = json.dumps(obj, indent=indent, sort_keys=False, allow_nan=False)
-    except ValueError:
-        raise ValueError(f"{path}: refusing to write a non-finite number into JSON") from None
-    write_text(path, text + "\n")
+    write_text(path, dumps(obj, indent=indent, where=str(path)) + "\n")
 
 
 def write_jsonl(path, rows) -> None:
@@ -118,13 +160,22 @@ def write_jsonl(path, rows) -> None:
                 raise ValueError(f"{path}: refusing to write a non-finite number into JSON") from None
 
 
-def _parse(text: str, where: str):
+@contextmanager
+def _json_errors(where: str):
+    """A JSON decoding error inside the block as one UserError line naming ``where``."""
     try:
-        return loads(text)
+        yield
     except json.JSONDecodeError as err:
         raise UserError(f"{where}: not valid JSON ({err.msg} at line {err.lineno}, column {err.colno})") from None
     except DuplicateKeyError as err:
         raise UserError(f"{where}: not valid JSON ({err})") from None
+    except RecursionError:  # json's decoder recurses once per level: [[[[...]]]] 100k deep overflows it
+        raise UserError(f"{where}: not valid JSON (nested too deeply)") from None
+
+
+def _parse(text: str, where: str):
+    with _json_errors(where):
+        return loads(text)
 
 
 def read_json(path, what: str = "file"):
@@ -139,15 +190,53 @@ def read_json(path, what: str = "file"):
 
 
 def read_jsonl(path, what: str = "file") -> list:
+    return list(iter_jsonl(path, what))
+
+
+def iter_jsonl(path, what: str = "file"):
+    """The rows of a JSONL file one at a time (a caller that drops rows holds only those it keeps)."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{what} not found: {path}")
-    rows = []
     try:
         with open(path, encoding="utf-8") as f:
             for lineno, line in enumerate(f, 1):
                 if line.strip():
-                    rows.append(_parse(line, f"{path}:{lineno}"))
+                    yield _parse(line, f"{path}:{lineno}")
     except UnicodeDecodeError:
         raise UserError(f"{path}: not UTF-8 text") from None
-    return rows
+
+
+_JSON_SPACE = re.compile(r"[ \t\n\r]*")
+
+
+def iter_object(text: str, where: str):
+    """The ``(key, value)`` pairs of the JSON object ``text``, decoded one value at a time, so that a caller
+    can drop the values it does not keep: a whole-document parse held about 16x the file in memory (1.4 GB
+    for 10**6 trajectories). Refusals as :func:`loads` (a key repeated at the top level is the caller's to
+    check). Text that is valid JSON but not an object yields ``(None, document)`` once."""
+    with _json_errors(where):
+        i = _JSON_SPACE.match(text).end()
+        if text[i:i + 1] != "{":
+            yield None, loads(text)
+            return
+        i = _JSON_SPACE.match(text, i + 1).end()
+        while text[i:i + 1] != "}":
+            if text[i:i + 1] != '"':
+                raise json.JSONDecodeError("Expecting property name enclosed in double quotes", text, i)
+            key, i = _DECODER.raw_decode(text, i)
+            i = _JSON_SPACE.match(text, i).end()
+            if text[i:i + 1] != ":":
+                raise json.JSONDecodeError("Expecting ':' delimiter", text, i)
+            value, i = _DECODER.raw_decode(text, _JSON_SPACE.match(text, i + 1).end())
+            yield key, value
+            i = _JSON_SPACE.match(text, i).end()
+            if text[i:i + 1] == ",":
+                i = _JSON_SPACE.match(text, i + 1).end()
+                if text[i:i + 1] == "}":
+                    raise json.JSONDecodeError("Illegal trailing comma before end of object", text, i)
+            elif text[i:i + 1] != "}":
+                raise json.JSONDecodeError("Expecting ',' delimiter", text, i)
+        end = _JSON_SPACE.match(text, i + 1).end()
+        if end != len(text):
+            raise json.JSONDecodeError("Extra data", text, end)

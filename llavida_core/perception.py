@@ -12,6 +12,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from llavida_core.guard import MAX_COORD_M, MAX_SPEED_MPS, check_array, check_text
+
 DEFAULT_L0_M = 20.0  # base radius (m); documented default, see docs/data-format.md
 DEFAULT_KAPPA_S = 1.5  # radius growth per m/s of ego speed (s)
 
@@ -41,6 +43,65 @@ class PerceptionProvider(abc.ABC):
     @abc.abstractmethod
     def objects(self, context: Any, sample_token: str) -> list[ObjectState]:
         """All objects of one keyframe. ``context`` is the builder's scene context (devkit handle, frames)."""
+
+
+MAX_SIZE_M = 1000.0  # as the table reader's bound on annotation sizes
+
+
+# The form of an ObjectState's arrays (None allowed for the future of a detector's objects).
+OBJECT_SHAPES = {"position_bev": (2,), "velocity_bev": (2,), "size_wlh": (3,), "history_bev": (4, 2),
+                 "history_mask": (4,), "future_bev": (6, 2), "future_mask": (6,)}
+
+
+def _malformed(o) -> str | None:
+    """What is wrong with the form of one provider object (its type, field types, array shapes), or None."""
+    from llavida_core.errors import brief_repr
+
+    if not isinstance(o, ObjectState):
+        return f"is {brief_repr(o)}, not an ObjectState"
+    for name in ("track_id", "category", "cls"):
+        if not isinstance(getattr(o, name), str) or not getattr(o, name):
+            return f"its {name} is {brief_repr(getattr(o, name))}, not text"
+    for name, shape in OBJECT_SHAPES.items():
+        value = getattr(o, name)
+        if value is None and name.startswith("future_"):
+            continue
+        try:
+            kind = np.asarray(value).dtype.kind if isinstance(value, (np.ndarray, list, tuple)) else None
+        except ValueError:  # ragged nesting
+            kind = None
+        if kind not in ("i", "u", "f") or np.shape(value) != shape:
+            return f"its {name} is {brief_repr(value)}, not {'x'.join(map(str, shape))} numbers"
+    for name in ("yaw_bev", "score"):
+        value = getattr(o, name)
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+            return f"its {name} is {brief_repr(value)}, not a number"
+    return None
+
+
+def check_objects(objects: list[ObjectState], where: str) -> list[ObjectState]:
+    """A provider's objects as the prompt and the answer need them (any provider, built-in or not): a list of
+    ObjectState with arrays of the documented shapes (else a PluginError naming the object), class and
+    category text without answer markup, finite numbers within bounds (positions 100 km, speeds 100 m/s)."""
+    from llavida_core.errors import PluginError, brief_repr
+
+    if not isinstance(objects, (list, tuple)):
+        raise PluginError(f"{where}: objects() returned {brief_repr(objects)}, not a list of ObjectState")
+    for i, o in enumerate(objects):
+        problem = _malformed(o)
+        if problem is not None:
+            raise PluginError(f"{where}: objects() returned a malformed object: object {i} {problem}")
+    for o in objects:
+        at = f"{where} object {o.track_id!r}"
+        check_text(o.cls, f"{at} cls")
+        check_text(o.category, f"{at} category")
+        for name, bound in (("position_bev", MAX_COORD_M), ("velocity_bev", MAX_SPEED_MPS), ("yaw_bev", np.inf),
+                            ("size_wlh", MAX_SIZE_M), ("history_bev", MAX_COORD_M), ("future_bev", MAX_COORD_M),
+                            ("score", np.inf)):
+            value = getattr(o, name)
+            if value is not None or name != "future_bev":
+                check_array(value, f"{at} {name}", bound)
+    return objects
 
 
 def selection_radius(speed_mps: float, l0: float = DEFAULT_L0_M, kappa: float = DEFAULT_KAPPA_S) -> float:

@@ -19,7 +19,7 @@ from typing import Any
 import pluggy
 
 from llavida_core import hookspecs
-from llavida_core.errors import PluginError, unknown_name
+from llavida_core.errors import PluginError, brief_repr, error_summary, unknown_name
 
 ENTRY_POINT_GROUP = "llavida"
 ALLOWLIST_ENV = "LLAVIDA_LOAD_PLUGINS"
@@ -48,6 +48,11 @@ class Registry:
         if name not in found:
             raise unknown_name(kind, name, found)
         return found[name].obj
+
+    def plugin_of(self, kind: str, name: str) -> str | None:
+        """The plugin that registered ``name`` as a ``kind`` (None when none did)."""
+        found = self.items.get(kind, {}).get(name)
+        return found.plugin if found is not None else None
 
     def names(self, kind: str) -> list[str]:
         return sorted(self.items.get(kind, {}))
@@ -92,30 +97,65 @@ def _plugin_version(pm: pluggy.PluginManager, plugin: object) -> str | None:
     return getattr(plugin, "__version__", None)
 
 
+def _skip_hint(plugin: str) -> str:
+    return f"; --disable-plugin {plugin} starts without it"
+
+
+def _invalid(plugin: str, err: pluggy.PluginValidationError) -> PluginError:
+    """pluggy's refusal of a hook (a wrong signature, an unknown hook name) as one line."""
+    return PluginError(f"plugin {plugin!r}: {' '.join(str(err).split())}{_skip_hint(plugin)}")
+
+
+def kind_type(kind: str) -> type:
+    """The class every object registered as ``kind`` must be an instance of (``hookspecs.KIND_TYPES``)."""
+    import importlib
+
+    module, _, name = hookspecs.KIND_TYPES[kind].partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _registrar(registry: Registry, kind: str, hook_name: str, plugin: str, version: str | None):
+    """The ``register`` callback handed to one plugin's hook: checks the object, attributes it to ``plugin``."""
+    base = kind_type(kind)
+
+    def register(obj):
+        where = f"plugin {plugin!r} ({hook_name})"
+        if not isinstance(obj, base):
+            raise PluginError(f"{where} registered {brief_repr(obj)} as a {kind}; expected an instance of "
+                              f"{base.__module__}.{base.__qualname__}{_skip_hint(plugin)}")
+        name = getattr(obj, "name", None)
+        if not isinstance(name, str) or not name:
+            raise PluginError(f"{where} registered a {kind} without a string `name`: {brief_repr(obj)}")
+        bucket = registry.items.setdefault(kind, {})
+        if name in bucket:
+            raise PluginError(f"{kind} {name!r} is registered twice: by plugin {bucket[name].plugin!r} "
+                              f"and by plugin {plugin!r}")
+        bucket[name] = Registration(kind, name, obj, plugin, version)
+
+    return register
+
+
 def _collect(pm: pluggy.PluginManager) -> Registry:
     registry = Registry(pm)
-    plugins = [(pm.get_name(p), p) for p in pm.get_plugins()]
+    plugins = sorted(((pm.get_name(p), p) for p in pm.get_plugins()), key=lambda item: item[0])
     for kind, hook_name in hookspecs.KIND_HOOKS.items():
-        for plugin_name, plugin in sorted(plugins, key=lambda item: item[0]):
-            if not hasattr(plugin, hook_name):
+        implemented = {id(impl.plugin) for impl in getattr(pm.hook, hook_name).get_hookimpls()}
+        for plugin_name, plugin in plugins:
+            if id(plugin) not in implemented:
+                if hasattr(plugin, hook_name):  # a plain function of the hook's name: silently never called
+                    raise PluginError(f"plugin {plugin_name!r} defines {hook_name} without @hookimpl (from "
+                                      f"llavida_core.hookspecs){_skip_hint(plugin_name)}")
                 continue
-            version = _plugin_version(pm, plugin)
-
-            def register(obj, _kind=kind, _plugin=plugin_name, _version=version):
-                name = getattr(obj, "name", None)
-                if not isinstance(name, str) or not name:
-                    raise PluginError(f"plugin {_plugin!r} registered a {_kind} without a string `name`: {obj!r}")
-                bucket = registry.items.setdefault(_kind, {})
-                if name in bucket:
-                    raise PluginError(
-                        f"{_kind} {name!r} is registered twice: by plugin {bucket[name].plugin!r} "
-                        f"and by plugin {_plugin!r}"
-                    )
-                bucket[name] = Registration(_kind, name, obj, _plugin, _version)
-
+            register = _registrar(registry, kind, hook_name, plugin_name, _plugin_version(pm, plugin))
             # One plugin at a time (through pluggy, so tracing sees it) to attribute each registration.
             others = [p for n, p in plugins if n != plugin_name]
-            pm.subset_hook_caller(hook_name, remove_plugins=others)(register=register)
+            try:
+                pm.subset_hook_caller(hook_name, remove_plugins=others)(register=register)
+            except PluginError:
+                raise
+            except Exception as err:  # a plugin's bug: one line naming it and the hook, not a traceback
+                raise PluginError(f"plugin {plugin_name!r}: hook {hook_name} raised {error_summary(err)}"
+                                  f"{_skip_hint(plugin_name)}") from err
     return registry
 
 
@@ -133,10 +173,22 @@ def make_plugin_manager(
     load_entry_points: bool = True,
     trace: bool | None = None,
 ) -> pluggy.PluginManager:
-    """Build a fresh plugin manager. Never module-global: tests and the CLI each make their own."""
+    """Build a fresh plugin manager. Never module-global: tests and the CLI each make their own.
+
+    A name in ``disabled`` or ``LLAVIDA_LOAD_PLUGINS`` that is no plugin is refused (a typo used to leave the
+    plugin on, or off, silently); a disabled plugin is never imported, so one that fails at import can be
+    switched off."""
     pm = pluggy.PluginManager("llavida")
     pm.add_hookspecs(hookspecs)
+    extra_plugins = list(extra_plugins)
+    modules = _env_module_names()
+    entry_points = _entry_point_names()
     disabled = set(disabled)
+    known = {*entry_points, *modules, *(name for _, name in extra_plugins)}
+    unknown = sorted(disabled - known)
+    if unknown:
+        raise PluginError(f"--disable-plugin {unknown[0]!r}: no plugin of that name; known: "
+                          f"{', '.join(sorted(known))}")
     for name in disabled:
         pm.set_blocked(name)
     if trace is None:
@@ -145,31 +197,75 @@ def make_plugin_manager(
         pm.trace.root.setwriter(lambda msg: sys.stderr.write(msg))
         pm.enable_tracing()
     if load_entry_points:
-        allow = _allowlist()
-        if allow is None:
-            pm.load_setuptools_entrypoints(ENTRY_POINT_GROUP)
-        else:
-            for name in sorted(allow):
-                pm.load_setuptools_entrypoints(ENTRY_POINT_GROUP, name=name)
-    for plugin, name in [*extra_plugins, *_env_modules()]:
+        _load_entry_points(pm, entry_points)
+    for plugin, name in [*extra_plugins, *_env_modules(pm, modules)]:
         if not pm.is_blocked(name):
-            pm.register(plugin, name=name)
+            _register(pm, plugin, name)
+    try:
+        pm.check_pending()  # a @hookimpl whose name is no hook (a typo) would never be called
+    except pluggy.PluginValidationError as err:
+        raise _invalid(pm.get_name(err.plugin) or brief_repr(err.plugin), err) from None
     return pm
 
 
-def _env_modules() -> list[tuple[object, str]]:
-    """The modules named in ``LLAVIDA_PLUGIN_MODULES``, imported (a failing import: one line)."""
+def _entry_point_names() -> list[str]:
+    import importlib.metadata
+
+    return sorted({ep.name for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)})
+
+
+def _load_entry_points(pm: pluggy.PluginManager, names: list[str]) -> None:
+    """The installed plugins (those of ``LLAVIDA_LOAD_PLUGINS`` when it is set), one at a time so that a
+    failing one is named."""
+    allow = _allowlist()
+    if allow is not None:
+        unknown = sorted(allow - set(names))
+        if unknown:
+            raise PluginError(f"{ALLOWLIST_ENV}: no installed plugin {unknown[0]!r}; installed: "
+                              f"{', '.join(names) if names else '(none)'}")
+        names = [n for n in names if n in allow]
+    for name in names:
+        if pm.is_blocked(name):
+            continue  # never imported
+        try:
+            pm.load_setuptools_entrypoints(ENTRY_POINT_GROUP, name=name)
+        except pluggy.PluginValidationError as err:
+            raise _invalid(name, err) from None
+        except Exception as err:  # an import error of a third-party plugin: one line, not a traceback
+            raise PluginError(f"plugin {name!r} cannot be loaded ({error_summary(err)}){_skip_hint(name)}") from err
+
+
+def _register(pm: pluggy.PluginManager, plugin: object, name: str) -> None:
+    """``pm.register`` with its refusals as one line: a wrong hook signature, a module registered twice."""
+    try:
+        pm.register(plugin, name=name)
+    except pluggy.PluginValidationError as err:
+        raise _invalid(name, err) from None
+    except ValueError:
+        other = next((pm.get_name(p) for p in pm.get_plugins() if p is plugin), None)
+        if other is not None:  # e.g. LLAVIDA_PLUGIN_MODULES naming the module of an installed entry point
+            raise PluginError(f"plugin {name!r}: this module is already loaded as plugin {other!r}; name it "
+                              f"once") from None
+        raise PluginError(f"plugin {name!r}: another plugin is already registered under this name") from None
+
+
+def _env_module_names() -> list[str]:
+    return [n for n in (n.strip() for n in os.environ.get(MODULES_ENV, "").split(",")) if n]
+
+
+def _env_modules(pm: pluggy.PluginManager, names: list[str]) -> list[tuple[object, str]]:
+    """The modules named in ``LLAVIDA_PLUGIN_MODULES``, imported unless disabled (a failing import: one line)."""
     import importlib
 
     out = []
-    for name in (n.strip() for n in os.environ.get(MODULES_ENV, "").split(",")):
-        if not name:
-            continue
+    for name in names:
+        if pm.is_blocked(name):
+            continue  # never imported: --disable-plugin switches off a module that fails at import
         try:
             out.append((importlib.import_module(name), name))
         except Exception as err:  # any import failure of an operator's module is one line, not a traceback
-            raise PluginError(f"{MODULES_ENV}: cannot import plugin module {name!r} ({type(err).__name__}: "
-                              f"{str(err).splitlines()[0] if str(err) else ''})") from None
+            raise PluginError(f"{MODULES_ENV}: cannot import plugin module {name!r} ({error_summary(err)})"
+                              f"{_skip_hint(name)}") from None
     return out
 
 

@@ -19,7 +19,6 @@ class ChatTemplate(abc.ABC):
     image_placeholder: ClassVar[str]
 
     def render(self, messages: list[dict], *, add_generation_prompt: bool) -> str:
-        from jinja2.sandbox import ImmutableSandboxedEnvironment
+        from llavida_core.chat_render import render
 
-        env = ImmutableSandboxedEnvironment(trim_blocks=True, lstrip_blocks=True)
-        return env.from_string(self.jinja).render(messages=messages, add_generation_prompt=add_generation_prompt)
+        return render(self.jinja, messages=messages, add_generation_prompt=add_generation_prompt)

@@ -6,16 +6,20 @@ Qwen2.5-VL pixel budgets, InternVL dynamic tiles) and must make placeholder coun
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from typing import Annotated
+
+from pydantic import BaseModel, ConfigDict, Field
+
+_Side = Annotated[int, Field(ge=1, le=16)]  # tiles per side, pooling window
 
 
 class Tiler(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     name: str
-    grid: tuple[int, int] = (1, 1)  # tiles (rows, cols) the image is cut into
+    grid: tuple[_Side, _Side] = (1, 1)  # tiles (rows, cols) the image is cut into
     base_view: bool = False  # also encode the whole image at tile resolution
-    pool: int = 1  # average pooling of each tile's token grid (pool x pool)
+    pool: _Side = 1  # average pooling of each tile's token grid (pool x pool)
     description: str = ""
 
     @property

@@ -14,17 +14,24 @@ from llavida_core.hookspecs import hookimpl
 from llavida_core.plugins import load_registry, make_plugin_manager
 
 
-class _Named:
-    def __init__(self, name):
-        self.name = name
+def _sample(hook_name, name):
+    """The smallest object of the hook's kind named ``name`` (the registry refuses objects of another type)."""
+    from llavida_core.plugins import kind_type
+
+    kind = {hook: k for k, hook in hookspecs.KIND_HOOKS.items()}[hook_name]
+    base = kind_type(kind)
+    if kind == "tiler":
+        return base(name=name)
+    stubs = {method: lambda self, *args, **kwargs: None for method in base.__abstractmethods__}
+    return type(f"Sample{kind.title()}", (base,), {"name": name, **stubs})()
 
 
 def _plugin(**hooks):
-    """A plugin module whose hooks register one _Named object each: hooks = {hook_name: obj_name}."""
+    """A plugin module whose hooks register one sample object each: hooks = {hook_name: obj_name}."""
     mod = types.ModuleType("sample_plugin")
     for hook_name, obj_name in hooks.items():
-        def impl(register, _n=obj_name):
-            register(_Named(_n))
+        def impl(register, _n=obj_name, _hook=hook_name):
+            register(_sample(_hook, _n))
         impl.__name__ = hook_name
         setattr(mod, hook_name, hookimpl(impl))
     return mod

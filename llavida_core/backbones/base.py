@@ -20,12 +20,16 @@ import abc
 from pathlib import Path
 from typing import Any, ClassVar
 
-from llavida_core.backbone import PRESETS, Backbone, BackboneOptions, Encoded, LoadedBackbone
+from llavida_core.backbone import FLOAT_DTYPES, PRESETS, Backbone, BackboneOptions, Encoded, LoadedBackbone
 from llavida_core.backbones import encoding
 from llavida_core.backbones.loading import (
     build_on_meta,
+    check_loading_info,
     check_model_files,
+    check_weight_coverage,
+    checkpoint_dtype,
     count_parameters,
+    held_logs,
     hub_error,
     resolve_source,
     vendored_config,
@@ -73,9 +77,10 @@ class HFLoadedBackbone(LoadedBackbone):
 
         state_dict = None
         if dtype is not None:
-            target = getattr(torch, dtype, None)
-            if not isinstance(target, torch.dtype):
-                raise UserError(f"backbone {self.spec.name} option save_dtype: unknown torch dtype {dtype!r}")
+            if dtype not in FLOAT_DTYPES:  # int8 / bool casts destroyed every weight
+                raise UserError(f"backbone {self.spec.name} option save_dtype: {dtype!r} is not one of "
+                                f"{', '.join(FLOAT_DTYPES)}")
+            target = getattr(torch, dtype)
             state_dict = {k: v.to(target) if v.is_floating_point() else v for k, v in self.model.state_dict().items()}
         self.model.save_pretrained(directory, state_dict=state_dict)
         if dtype is not None:  # save_pretrained writes the model's own dtype; say what the weights are
@@ -179,12 +184,11 @@ class HFBackbone(Backbone):
         path, kwargs = resolve_source(source)  # before the heavy imports: a bad path fails in milliseconds
 
         import torch
-        from safetensors import SafetensorError
-        from transformers import AutoProcessor
 
         self.check_model_type(path)
         if Path(path).is_dir():
             check_model_files(Path(path))
+            checkpoint_dtype(path)
         dtype = getattr(torch, options.dtype, None)
         if not isinstance(dtype, torch.dtype):
             raise UserError(f"backbone {self.name} option dtype: unknown torch dtype {options.dtype!r}")
@@ -196,20 +200,40 @@ class HFBackbone(Backbone):
                 bnb_4bit_compute_dtype=torch.bfloat16)
         elif quantization is not None:
             raise UserError(f"backbone {self.name}: unknown quantization {quantization!r} (known: nf4)")
-        try:
-            model = self.model_class().from_pretrained(path, dtype=dtype, trust_remote_code=options.trust_remote_code,
-                                                       **kwargs)
-            processor = AutoProcessor.from_pretrained(path, trust_remote_code=options.trust_remote_code, **kwargs)
-        except (OSError, ValueError, SafetensorError) as err:
-            if isinstance(err, OSError) and kwargs.get("local_files_only") and not Path(path).is_dir():
-                raise hub_error(source, err) from None
-            lines = str(err).strip().splitlines() or [type(err).__name__]
-            raise UserError(f"could not load {source}: {lines[0]}") from None
+        model, processor = self._from_pretrained(source, path, dtype, options, kwargs)
         model.eval()
         processor = self.prepare_processor(processor, options)
         if options.template is not None:  # chosen explicitly: over the checkpoint's own
             self._set_template(processor, template)
+        from llavida_core.chat_render import check_processor_template
+
+        check_processor_template(processor, source)
         return self.loaded_class(self, model, processor, options)
+
+    def _from_pretrained(self, source: str, path: str, dtype, options: BackboneOptions, kwargs: dict):
+        """Model and processor through transformers. Whatever their files break is one line (they come from
+        elsewhere: a tokenizer.json that is not one raised a KeyError), and so are tensors the weights lack or
+        hold in another shape: transformers would leave them random and go on."""
+        from transformers import AutoProcessor
+
+        try:
+            with held_logs("transformers.modeling_utils"):  # its load report, when we refuse what it reports
+                # mismatched shapes reported by name (a 4-bit load keeps transformers' own error: packed shapes)
+                model, info = self.model_class().from_pretrained(
+                    path, dtype=dtype, trust_remote_code=options.trust_remote_code, output_loading_info=True,
+                    ignore_mismatched_sizes="quantization_config" not in kwargs, **kwargs)
+                check_loading_info(source, info)
+            processor = AutoProcessor.from_pretrained(path, trust_remote_code=options.trust_remote_code, **kwargs)
+        except UserError:
+            raise
+        except Exception as err:
+            if isinstance(err, OSError) and kwargs.get("local_files_only") and not Path(path).is_dir():
+                raise hub_error(source, err) from None
+            lines = str(err).strip().splitlines() or [""]
+            why = lines[0] if isinstance(err, (OSError, ValueError)) and lines[0] else \
+                f"{type(err).__name__}: {lines[0][:200]}"
+            raise UserError(f"could not load {source}: {why}") from None
+        return model, processor
 
     def model_types(self) -> set[str]:
         """``model_type`` values of checkpoints this backbone loads: the real one and its model class's."""
@@ -226,6 +250,8 @@ class HFBackbone(Backbone):
             return path
         self.check_model_type(path)
         check_model_files(Path(path))
+        checkpoint_dtype(path)
+        check_weight_coverage(Path(path), self.model_class())
         return str(Path(path).resolve())
 
     def check_model_type(self, path: str) -> None:

@@ -53,8 +53,11 @@ def assistant(text: str) -> dict:
 
 
 def render(processor, messages: list[dict], *, add_generation_prompt: bool) -> str:
-    return processor.apply_chat_template(strip_image_fields(messages), tokenize=False,
-                                         add_generation_prompt=add_generation_prompt)
+    """``processor.apply_chat_template(..., tokenize=False)``, byte for byte, in a sandbox with a work budget (a
+    checkpoint's template is code from elsewhere: :mod:`llavida_core.chat_render`)."""
+    from llavida_core.chat_render import render_messages
+
+    return render_messages(processor, strip_image_fields(messages), add_generation_prompt=add_generation_prompt)
 
 
 def end_of_turn_text(processor, messages: list[dict]) -> str:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 
-from llavida_core.errors import unknown_name
+from llavida_core.errors import UserError, unknown_name
 from llavida_core.tiler import IDENTITY_TILER, PAPER_TILER, Tiler
 
 BUILTIN_TILERS = {t.name: t for t in (PAPER_TILER, IDENTITY_TILER)}
@@ -35,6 +35,19 @@ def resolve_tiler(tiler: str | Tiler) -> Tiler:
 def tiler_token_budget(tiler: Tiler, view_tokens: int) -> int:
     """Vision tokens one image yields under ``tiler`` when one view encodes to ``view_tokens`` patch tokens."""
     return tiler.num_views * view_tokens // (tiler.pool ** 2)
+
+
+def merged_pixel_budget(tiler: str | Tiler, view_pixels: int, min_pixels: int, *, patch: int = 14,
+                        merge: int = 28) -> tuple[int, int]:
+    """``(min_pixels, max_pixels)`` of a patch-merging image processor (the Qwen2-VL family: one token per
+    ``merge`` x ``merge`` px) under ``tiler`` when one view is ``view_pixels`` square; a budget below
+    ``min_pixels`` (a small view under a large pooling window: zero tokens) is a UserError."""
+    tiler = resolve_tiler(tiler)
+    high = tiler_token_budget(tiler, (view_pixels // patch) ** 2) * merge**2
+    if high < max(min_pixels, merge**2):
+        raise UserError(f"backbone option view_pixels {view_pixels} under tiler {tiler.name!r} gives a budget of "
+                        f"{high} pixels, below min_pixels {min_pixels}: raise view_pixels")
+    return min_pixels, high
 
 
 def pooled_grid(height: int, width: int, pool: int) -> tuple[int, int]:

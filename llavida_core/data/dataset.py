@@ -18,6 +18,7 @@ from pydantic import ValidationError
 from llavida_core.data.occupancy import unpack
 from llavida_core.data.options import BuildOptions, nest_v1
 from llavida_core.errors import UserError
+from llavida_core.guard import is_inside
 from llavida_core.io import read_json, read_jsonl
 
 SPLITS = ("train", "val")
@@ -126,10 +127,16 @@ class Dataset:
         return [r for f in self.record_files(split) for r in read_jsonl(f, "record file")]
 
     def image_path(self, record: dict, view: str) -> Path:
+        """The image's path under the dataroot; a record (of a tampered dataset) naming a path outside it is
+        refused: ``predict`` opened ``../../etc/...`` as a camera image."""
         cams = record.get("cameras") or {}
-        if view not in cams:
+        if not isinstance(cams, dict) or not isinstance(cams.get(view), dict):
             raise UserError(f"record {record.get('sample_token')}: no camera {view!r}")
-        return self.dataroot / cams[view]["path"]
+        path = cams[view].get("path")
+        if not is_inside(self.dataroot, path):
+            raise UserError(f"{self.root}: record {record.get('sample_token')} camera {view} path {path!r} is not "
+                            f"a path inside the dataroot {self.dataroot}")
+        return self.dataroot / path
 
     def gt(self, split: str) -> SplitGT:
         self._check_split(split)

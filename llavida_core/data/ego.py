@@ -15,7 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from llavida_core.errors import UserError
 from llavida_core.geometry import Rigid
+from llavida_core.guard import MAX_ACCEL_MPS2, MAX_SPEED_MPS, MAX_YAW_RATE_RADPS, check_numbers, is_int
 
 HISTORY_STEPS = 4  # -2.0, -1.5, -1.0, -0.5 s
 FUTURE_STEPS = 6  # +0.5 ... +3.0 s
@@ -75,9 +77,14 @@ class CanPoses:
     rotation_rate: np.ndarray  # (M, 3)
 
     @classmethod
-    def from_messages(cls, messages: list[dict]) -> CanPoses | None:
+    def from_messages(cls, messages: list[dict], where: str = "CAN bus pose messages") -> CanPoses | None:
+        """The messages as arrays; a message that is not physical (NaN, text, 1e300 m/s) is a UserError."""
+        if not isinstance(messages, list):
+            raise UserError(f"{where}: expected a list of pose messages, got {type(messages).__name__}")
         if not messages:
             return None
+        for i, m in enumerate(messages):
+            _check_message(m, f"{where}: message {i}")
         msgs = sorted(messages, key=lambda m: m["utime"])
         return cls(np.array([m["utime"] for m in msgs], dtype=np.int64),
                    np.array([m["vel"] for m in msgs], dtype=np.float64),
@@ -88,6 +95,26 @@ class CanPoses:
         """(speed, acceleration, yaw rate) of the last message at or before ``timestamp_us`` (else the first)."""
         i = max(int(np.searchsorted(self.utime, timestamp_us, side="right")) - 1, 0)
         return float(self.vel[i, 0]), float(self.accel[i, 0]), float(self.rotation_rate[i, 2])
+
+
+CAN_BOUNDS = (("vel", MAX_SPEED_MPS), ("accel", MAX_ACCEL_MPS2), ("rotation_rate", MAX_YAW_RATE_RADPS))
+
+
+def _check_message(message, where: str) -> None:
+    if not isinstance(message, dict):
+        raise UserError(f"{where}: expected an object, got {type(message).__name__}")
+    if not is_int(message.get("utime")):
+        raise UserError(f"{where} utime is {message.get('utime')!r}: expected an integer (microseconds)")
+    for name, bound in CAN_BOUNDS:
+        check_numbers(message.get(name), (3,), f"{where} (utime {message['utime']}) {name}", bound=bound)
+
+
+def check_state(speed: float, acceleration: float, yaw_rate: float, where: str) -> None:
+    """An ego state beyond the physical bounds (from poses: two poses a microsecond apart) is refused."""
+    for name, value, bound in (("speed", speed, MAX_SPEED_MPS), ("acceleration", acceleration, MAX_ACCEL_MPS2),
+                               ("yaw rate", yaw_rate, MAX_YAW_RATE_RADPS)):
+        if not abs(value) <= bound:  # NaN fails too
+            raise UserError(f"{where}: ego {name} {value:.4g} is beyond the physical bound {bound:g}")
 
 
 def relative_positions_bev(lidar2global: list[Rigid], index: int, offsets) -> tuple[np.ndarray, np.ndarray]:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 STEPS_PER_INTERVAL = 2  # keyframes at 2 Hz, meta-actions at 1 Hz
 N_INTERVALS = 3
@@ -30,18 +30,18 @@ N_INTERVALS = 3
 class MetaActionConfig(BaseModel):
     """Every threshold of the rule-based labeller (recorded in DS/metadata.json ``thresholds``)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    straight_max_deg: float = 5.0
-    turn_min_deg: float = 20.0
-    stop_speed_mps: float = 0.1
-    brake_to_stop_dv_mps: float = -0.5
-    decelerate_dv_mps: float = -0.25
-    accelerate_dv_mps: float = 0.25
+    straight_max_deg: float = Field(5.0, ge=0, le=180)
+    turn_min_deg: float = Field(20.0, ge=0, le=180)
+    stop_speed_mps: float = Field(0.1, ge=0, le=100)
+    brake_to_stop_dv_mps: float = Field(-0.5, ge=-100, le=0)
+    decelerate_dv_mps: float = Field(-0.25, ge=-100, le=0)
+    accelerate_dv_mps: float = Field(0.25, ge=0, le=100)
     change_lane: bool = False  # named extension
-    change_lane_min_m: float = 2.5
+    change_lane_min_m: float = Field(2.5, ge=0, le=100)
     reverse: bool = False  # named extension
-    reverse_max_forward_m: float = -0.2
+    reverse_max_forward_m: float = Field(-0.2, ge=-100, le=0)
 
 
 def lateral_action(dpsi_rad: float, lateral_left_m: float = 0.0, cfg: MetaActionConfig | None = None) -> str:

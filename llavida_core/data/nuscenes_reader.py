@@ -10,7 +10,6 @@ import contextlib
 import io
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -19,6 +18,7 @@ import numpy as np
 from llavida_core.data.ego import CanPoses, PoseTrack
 from llavida_core.errors import UserError
 from llavida_core.geometry import Rigid, lidar2global, yaw_from_quat
+from llavida_core.guard import MAX_COORD_M, MAX_SPEED_MPS, check_numbers, check_text, is_inside, is_int
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")
@@ -118,6 +118,8 @@ class NuScenesReader:
         self.version = version
         _check_layout(self.dataroot, version)
         self.nusc = _load_devkit(self.dataroot, version)
+        for cat in self.nusc.category:  # category names reach the prompts and answers (object classes)
+            check_text(cat.get("name"), f"{self._table('category')}: category {cat.get('token')} name")
         self._can = self._open_can_bus()
 
     def _open_can_bus(self):
@@ -166,8 +168,15 @@ class NuScenesReader:
         except KeyError as err:
             raise UserError(f"nuScenes tables under {self.dataroot / self.version} reference a missing token "
                             f"{err} (scene {scene['name']})") from None
-        return SceneData(scene["token"], scene["name"], split, scene.get("description", ""),
-                         log.get("location", ""), keyframes, poses, self._can_poses(scene["name"]), anns)
+        # free text that reaches the reasoning (the gold answer): no answer markup
+        description = check_text(scene.get("description", ""), f"{self._table('scene')}: scene {scene['token']} "
+                                                                f"description")
+        location = check_text(log.get("location", ""), f"{self._table('log')}: log {log.get('token')} location")
+        return SceneData(scene["token"], scene["name"], split, description, location, keyframes, poses,
+                         self._can_poses(scene["name"]), anns)
+
+    def _table(self, name: str) -> Path:
+        return self.dataroot / self.version / f"{name}.json"
 
     def _keyframes(self, scene: dict) -> list[Keyframe]:
         nusc = self.nusc
@@ -175,49 +184,72 @@ class NuScenesReader:
         token = scene["first_sample_token"]
         while token:
             if token in seen:
-                raise UserError(f"{self.dataroot / self.version / 'sample.json'}: the sample.next chain of scene "
-                                f"{scene['name']} loops back to sample {token}")
+                raise UserError(f"{self._table('sample')}: the sample.next chain of scene {scene['name']} loops "
+                                f"back to sample {token}")
             seen.add(token)
             sample = nusc.get("sample", token)
             if "LIDAR_TOP" not in sample["data"]:
-                raise UserError(f"{self.dataroot / self.version / 'sample_data.json'}: sample {token} has no "
-                                f"LIDAR_TOP keyframe")
+                raise UserError(f"{self._table('sample_data')}: sample {token} has no LIDAR_TOP keyframe")
             lidar = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
             pose = nusc.get("ego_pose", lidar["ego_pose_token"])
             self._check_finite(pose, "ego_pose")
             calib = nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"])
-            cams = {}
-            for ch in CAMERAS:
-                if ch not in sample["data"]:
-                    raise UserError(f"{self.dataroot / self.version / 'sample_data.json'}: sample {token} has no "
-                                    f"{ch} keyframe")
-                sd = nusc.get("sample_data", sample["data"][ch])
-                cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
-                ep = nusc.get("ego_pose", sd["ego_pose_token"])
-                self._check_finite(ep, "ego_pose")
-                self._check_inside(sd)
-                cams[ch] = {"path": sd["filename"], "intrinsics": cs["camera_intrinsic"],
-                            "sensor2ego_translation": cs["translation"], "sensor2ego_rotation": cs["rotation"],
-                            "ego2global_translation": ep["translation"], "ego2global_rotation": ep["rotation"]}
-            out.append(Keyframe(token, int(sample["timestamp"]), lidar2global(pose, calib), pose, calib, cams))
+            self._check_finite(calib, "calibrated_sensor")
+            cams = {ch: self._camera(sample, ch) for ch in CAMERAS}
+            kf = Keyframe(token, sample["timestamp"], lidar2global(pose, calib), pose, calib, cams)
+            self._check_step(out[-1] if out else None, kf, scene)
+            out.append(kf)
             token = sample["next"]
         return out
+
+    def _camera(self, sample: dict, ch: str) -> dict:
+        """One camera of a keyframe: image path (inside the dataroot), intrinsics, sensor and ego poses."""
+        nusc = self.nusc
+        if ch not in sample["data"]:
+            raise UserError(f"{self._table('sample_data')}: sample {sample['token']} has no {ch} keyframe")
+        sd = nusc.get("sample_data", sample["data"][ch])
+        cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+        ep = nusc.get("ego_pose", sd["ego_pose_token"])
+        self._check_finite(ep, "ego_pose")
+        self._check_finite(cs, "calibrated_sensor", intrinsic=True)
+        self._check_inside(sd)
+        return {"path": sd["filename"], "intrinsics": cs["camera_intrinsic"],
+                "sensor2ego_translation": cs["translation"], "sensor2ego_rotation": cs["rotation"],
+                "ego2global_translation": ep["translation"], "ego2global_rotation": ep["rotation"]}
+
+    def _check_step(self, prev: Keyframe | None, kf: Keyframe, scene: dict) -> None:
+        """Keyframe timestamps are integers that increase along the chain, and the ego moves between two
+        keyframes at most MAX_SPEED_MPS: a repeated timestamp divided by zero, a teleport became the GT."""
+        where = f"{self._table('sample')}: sample {kf.token} (scene {scene['name']})"
+        if not is_int(kf.timestamp):
+            raise UserError(f"{where} timestamp {kf.timestamp!r} is not an integer (microseconds)")
+        if prev is None:
+            return
+        dt = (kf.timestamp - prev.timestamp) * 1e-6
+        if dt <= 0:
+            raise UserError(f"{where} timestamp {kf.timestamp} is not after the previous keyframe's "
+                            f"({prev.timestamp}, sample {prev.token}): keyframe times must increase")
+        speed = math.dist(kf.ego_pose["translation"][:2], prev.ego_pose["translation"][:2]) / dt
+        if speed > MAX_SPEED_MPS:
+            raise UserError(f"{where}: the ego_pose moves {speed:.4g} m/s since sample {prev.token}, beyond the "
+                            f"physical bound of {MAX_SPEED_MPS:g} m/s")
 
     def _check_inside(self, sd: dict) -> None:
         """A sample_data filename must stay inside the dataroot: ``../../tmp/secret`` was accepted, and the
         OpenAI annotator then uploaded that file as a camera image."""
         name = sd.get("filename")
-        root = Path(self.dataroot).resolve()
-        if not isinstance(name, str) or not name or not (root / name).resolve().is_relative_to(root):
-            raise UserError(f"{self.dataroot / self.version / 'sample_data.json'}: sample_data {sd.get('token')} "
-                            f"filename {name!r} is not a path inside the dataroot")
+        if not is_inside(self.dataroot, name):
+            raise UserError(f"{self._table('sample_data')}: sample_data {sd.get('token')} filename {name!r} is not "
+                            f"a path inside the dataroot")
 
-    def _check_finite(self, record: dict, table: str) -> None:
-        """A pose with a NaN or an infinity built a dataset whose GT held NaN (and an evaluation of NaN)."""
-        values = list(record.get("translation", [])) + list(record.get("rotation", []))
-        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
-            raise UserError(f"{self.dataroot / self.version / (table + '.json')}: {table} {record.get('token')} "
-                            f"holds a non-finite or non-numeric translation/rotation")
+    def _check_finite(self, record: dict, table: str, intrinsic: bool = False) -> None:
+        """A pose with a NaN or an infinity built a dataset whose GT held NaN (and an evaluation of NaN); text
+        where a number belongs (``"1.5"``) was read as a number; a camera's intrinsics are a 3x3 matrix."""
+        where = f"{self._table(table)}: {table} {record.get('token')}"
+        check_numbers(record.get("translation"), (3,), f"{where} translation", bound=MAX_COORD_M)
+        check_numbers(record.get("rotation"), (4,), f"{where} rotation")
+        if intrinsic:
+            check_numbers(record.get("camera_intrinsic"), (3, 3), f"{where} camera_intrinsic")
 
     def _pose_track(self, keyframes: list[Keyframe]) -> PoseTrack:
         """Every LIDAR_TOP sample_data pose of the scene (keyframes and sweeps), time-sorted."""
@@ -236,11 +268,18 @@ class NuScenesReader:
             seen.add(sd["token"])
             pose = nusc.get("ego_pose", sd["ego_pose_token"])
             self._check_finite(pose, "ego_pose")
-            rows.append((sd["timestamp"], pose["translation"][0], pose["translation"][1], pose["rotation"]))
+            if not is_int(sd["timestamp"]):
+                raise UserError(f"{self._table('sample_data')}: sample_data {sd['token']} timestamp "
+                                f"{sd['timestamp']!r} is not an integer (microseconds)")
+            rows.append((sd["timestamp"], pose["translation"][0], pose["translation"][1], pose["rotation"], sd))
             if not sd["next"]:
                 break
             sd = nusc.get("sample_data", sd["next"])
         rows.sort(key=lambda r: r[0])
+        for a, b in zip(rows, rows[1:]):  # two poses at one instant made speeds of 0 / 0
+            if a[0] == b[0]:
+                raise UserError(f"{self._table('sample_data')}: LIDAR_TOP sample_data {a[4]['token']} and "
+                                f"{b[4]['token']} have the same timestamp {a[0]}")
         t = np.array([r[0] for r in rows], dtype=np.float64) * 1e-6
         pos = np.array([[r[1], r[2]] for r in rows], dtype=np.float64)
         yaw = yaw_from_quat(np.array([r[3] for r in rows], dtype=np.float64))
@@ -251,7 +290,7 @@ class NuScenesReader:
         recs = []
         for i, k in enumerate(keyframes):
             for ann_token in nusc.get("sample", k.token)["anns"]:
-                recs.append((i, nusc.get("sample_annotation", ann_token)))
+                recs.append((i, self._checked_annotation(nusc.get("sample_annotation", ann_token))))
         n = len(recs)
         table = AnnotationTable(
             kf=np.array([i for i, _ in recs], dtype=np.int64),
@@ -290,6 +329,13 @@ class NuScenesReader:
         table.track[table.instance_index, table.kf] = np.arange(n)
         return table
 
+    def _checked_annotation(self, rec: dict) -> dict:
+        """Numbers that are numbers: numpy read ``"1.5"`` as one, and ``"abc"`` was a traceback."""
+        where = f"{self._table('sample_annotation')}: sample_annotation {rec.get('token')}"
+        for name, shape in (("translation", (3,)), ("rotation", (4,)), ("size", (3,))):
+            check_numbers(rec.get(name), shape, f"{where} {name}")
+        return rec
+
     def _can_poses(self, scene_name: str) -> CanPoses | None:
         if self._can is None:
             return None
@@ -303,13 +349,14 @@ class NuScenesReader:
         try:
             with contextlib.redirect_stdout(io.StringIO()):
                 msgs = self._can.get_messages(scene_name, "pose", print_warnings=False)
-            return CanPoses.from_messages(msgs)
         except Exception:  # noqa: BLE001  (scene without CAN data, a name the CAN API refuses, a missing file)
             return None
+        return CanPoses.from_messages(msgs, str(path))  # outside the try: broken messages are an error
 
     # ---------------------------------------------------------------- files
     def check_image(self, relative_path: str) -> None:
-        path = self.dataroot / relative_path
-        if not os.path.isfile(path):
-            raise UserError(f"camera image not found: {path}")
+        """Cheap (header, size, mode, ``verify``): a bad image is found now, not mid-training."""
+        from llavida_core.images import check_image_file
+
+        check_image_file(self.dataroot / relative_path)
 

@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from llavida_core.bounds import MAX_SEED
 from llavida_core.data.meta_actions import MetaActionConfig
 from llavida_core.data.reasoning import OpenAIOptions
 from llavida_core.perception import DEFAULT_KAPPA_S, DEFAULT_L0_M
@@ -61,15 +62,15 @@ class BuildOptions(BaseModel):
 
     prompt: PromptOptions = PromptOptions()  # what the model sees (must match at prediction)
     direct_ratio: float = Field(0.0, ge=0.0, le=1.0)  # share of direct-output samples
-    seed: int = 0  # of the per-sample direct choice
+    seed: int = Field(0, ge=0, le=MAX_SEED)  # of the per-sample direct choice
     perception: str = "gt"
     perception_options: dict[str, Any] = {}  # passed to the provider's configure(), e.g. score_threshold
-    l0: float = DEFAULT_L0_M
-    kappa: float = DEFAULT_KAPPA_S
-    max_objects: int | None = None
+    l0: float = Field(DEFAULT_L0_M, ge=0, le=1000)  # m
+    kappa: float = Field(DEFAULT_KAPPA_S, ge=0, le=100)  # s
+    max_objects: int | None = Field(None, ge=0, le=1000)  # None: all within L(v)
     all_categories: bool = False  # objects of every category, not only the ten detection classes
     thresholds: MetaActionConfig = MetaActionConfig()
-    mission_threshold_m: float = 2.0
+    mission_threshold_m: float = Field(2.0, ge=0, le=1000)
     annotator: Literal["template", "openai"] = "template"
     openai: OpenAIOptions = OpenAIOptions()
     on_rejected: Literal["drop", "direct", "keep"] = "drop"

@@ -25,15 +25,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
+from llavida_core.bounds import MAX_NEW_TOKENS
 from llavida_core.errors import UserError
+from llavida_core.guard import answer_markup
 from llavida_core.io import write_json
 
 API_KEY_ENV = "OPENAI_API_KEY"
 MAX_REPLY_BYTES = 4 * 2**20  # a chat completion of max_tokens is kilobytes; a 50 MB reply was read whole
-# Answer markup in a reply would close <think> early and plant a trajectory in the stored label.
-ANSWER_MARKUP = re.compile(r"</?think>|</?prediction>|###")
 
 
 class _NoRedirect(urllib.request.HTTPRedirectHandler):
@@ -371,16 +371,16 @@ def accept(verdict: list | None, cumulative_gt: list) -> bool:
 
 # ---------------------------------------------------------------- client
 class OpenAIOptions(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     model: str = "gpt-4o"
     base_url: str = "https://api.openai.com/v1"
-    temperature: float = 0.0
-    max_tokens: int = 800
-    requests_per_minute: float = 60.0
-    max_retries: int = 5
-    backoff_s: float = 2.0  # first retry wait; doubles each time
-    timeout_s: float = 120.0
+    temperature: float = Field(0.0, ge=0, le=2)  # the API's range
+    max_tokens: int = Field(800, ge=1, le=MAX_NEW_TOKENS)
+    requests_per_minute: float = Field(60.0, ge=0, le=1e6)  # 0: no rate limit
+    max_retries: int = Field(5, ge=0, le=100)
+    backoff_s: float = Field(2.0, ge=0, le=3600)  # first retry wait; doubles each time
+    timeout_s: float = Field(120.0, gt=0, le=3600)
     add_images: bool = True
     cache_dir: str | None = None  # default DS/.cache/annotator
 
@@ -479,7 +479,9 @@ class OpenAIAnnotator(Annotator):
     def annotate(self, inp: AnnotatorInput) -> Reasoning:
         self.stats.annotated += 1
         text = self.client.complete(generation_messages(inp, self.options.add_images)).strip()
-        if ANSWER_MARKUP.search(text):  # never stored, whatever on_rejected says
+        # answer markup would close <think> early and plant a trajectory in the label: never stored, whatever
+        # on_rejected says (the rule every text source follows, llavida_core/guard.py)
+        if answer_markup(text) is not None:
             self.stats.rejected += 1
             return Reasoning(None, self.name, accepted=False)
         verdict_text = self.client.complete(verification_messages(inp, text, self.options.add_images))

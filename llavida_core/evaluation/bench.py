@@ -11,6 +11,10 @@ import numpy as np
 from llavida_core.evaluation.metrics import GRID, N_STEPS, PACKED_WIDTH, PROTOCOLS, evaluate_arrays
 from llavida_core.evaluation.reference import evaluate_reference
 
+# Random samples `bench evaluator` may generate: each holds 60 kB of packed maps (both protocols), so 50 000
+# are 3 GB and about 4 minutes of the per-sample loop (10**9 used to allocate until the process was killed).
+MAX_BENCH_SAMPLES = 50_000
+
 
 def random_samples(n: int, seed: int = 0, chunk: int = 512) -> dict[str, np.ndarray]:
     """Random but plausible samples: forward-driving trajectories, some masked steps, some waypoints

@@ -47,7 +47,8 @@ def run_evaluation(predictions: Mapping[str, object], gt: GroundTruth, protocols
     """
     protocols = _check_protocols(protocols)
     gt_tokens = set(gt.tokens)
-    extra = sum(1 for t in predictions if t not in gt_tokens)
+    # entries a loader dropped unread (load_predictions(path, gt.tokens)) plus those given here
+    extra = getattr(predictions, "extra_tokens", 0) + sum(1 for t in predictions if t not in gt_tokens)
     rows, trajs, actions, has_text = [], [], [], []
     missing: list[str] = []
     unparsed: dict[str, str] = {}

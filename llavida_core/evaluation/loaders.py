@@ -19,19 +19,29 @@ from llavida_core.answer import MAX_COORD_M, ParsedAnswer, parse_answer
 from llavida_core.errors import UserError
 from llavida_core.evaluation.groundtruth import load_gt  # noqa: F401  (re-exported: one place to import from)
 from llavida_core.evaluation.safe_pickle import safe_load
-from llavida_core.io import read_json, read_jsonl
+from llavida_core.io import iter_jsonl, iter_object
 
 ACCEPTED_SHAPES = ((6, 2), (12,), (1, 6, 2))
 
 
-def _from_rows(rows: list, path: Path) -> dict:
-    out: dict = {}
+class Predictions(dict):
+    """token -> prediction, and the number of entries for tokens outside the GT that were dropped unread
+    (when :func:`load_predictions` was given the GT's tokens)."""
+
+    extra_tokens: int = 0
+
+
+def _from_rows(rows, path: Path, keep=None) -> Predictions:
+    out = Predictions()
     for lineno, row in enumerate(rows, 1):
         if not isinstance(row, dict):
             raise UserError(f"{path}: row {lineno} is not a JSON object")
         token = row.get("token", row.get("sample_token"))
         if not isinstance(token, str):
             raise UserError(f"{path}: row {lineno} has no string field 'token'")
+        if keep is not None and token not in keep:
+            out.extra_tokens += 1
+            continue
         if token in out:
             raise UserError(f"{path}: token {token} appears twice (row {lineno})")
         if "trajectory" in row:
@@ -43,9 +53,52 @@ def _from_rows(rows: list, path: Path) -> dict:
     return out
 
 
-def load_predictions(path) -> dict:
-    """Read a predictions file into ``{token: array-like | ParsedAnswer}``; the format is detected."""
+ROW_KEYS = ("token", "sample_token", "trajectory", "text")  # the keys of a one-line JSONL row
+
+
+def _add(out: Predictions, key: str, value, keep, path: Path) -> None:
+    if keep is not None and key not in keep:
+        out.extra_tokens += 1
+    elif key in out:
+        raise UserError(f"{path}: not valid JSON (key {key!r} appears twice in one object)")
+    else:
+        out[key] = parse_answer(value) if isinstance(value, str) else value
+
+
+def _from_object(text: str, path: Path, keep) -> Predictions | None:
+    """A JSON object of token -> prediction, read one value at a time and kept only for ``keep``'s tokens;
+    None when the text is not JSON and the file may be JSONL."""
+    out, aside = Predictions(), {}
+    items = iter_object(text, str(path))
+    while True:
+        try:
+            key, value = next(items)
+        except StopIteration:
+            break
+        except UserError:
+            if path.suffix == ".json":
+                raise
+            return None
+        if key is None:
+            raise UserError(f"{path}: expected a JSON object of sample token -> [[x, y] x 6]")
+        if key in ROW_KEYS:
+            aside[key] = value
+        else:
+            _add(out, key, value, keep, path)
+    if "token" in aside and ("trajectory" in aside or "text" in aside):
+        return _from_rows([aside], path, keep)  # a one-line JSONL file
+    for key, value in aside.items():
+        _add(out, key, value, keep, path)
+    return out
+
+
+def load_predictions(path, tokens=None) -> Predictions:
+    """Read a predictions file into ``{token: array-like | ParsedAnswer}``; the format is detected.
+
+    ``tokens`` (the GT's): entries for other tokens are counted (``extra_tokens``) but neither parsed nor
+    kept, so a file with 10**6 of them costs seconds and holds no more than the GT's (it took 1.4 GB)."""
     path = Path(path)
+    keep = set(tokens) if tokens is not None else None
     if not path.is_file():
         raise UserError(f"predictions file not found: {path}")
     with open(path, "rb") as f:
@@ -54,20 +107,18 @@ def load_predictions(path) -> dict:
         obj = safe_load(path, what="predictions file")
         if not isinstance(obj, dict) or not all(isinstance(k, str) for k in obj):
             raise UserError(f"{path}: expected a pickled dict of sample token -> (6, 2) array")
-        return obj
-    if path.suffix == ".jsonl":
-        return _from_rows(read_jsonl(path, "predictions file"), path)
-    try:
-        obj = read_json(path, "predictions file")
-    except UserError:
-        if path.suffix == ".json":
-            raise
-        return _from_rows(read_jsonl(path, "predictions file"), path)
-    if isinstance(obj, dict) and "token" in obj and ("trajectory" in obj or "text" in obj):
-        return _from_rows([obj], path)  # a one-line JSONL file
-    if not isinstance(obj, dict):
-        raise UserError(f"{path}: expected a JSON object of sample token -> [[x, y] x 6]")
-    return {k: parse_answer(v) if isinstance(v, str) else v for k, v in obj.items()}
+        out = Predictions((k, v) for k, v in obj.items() if keep is None or k in keep)
+        out.extra_tokens = len(obj) - len(out)
+        return out
+    if path.suffix != ".jsonl":
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise UserError(f"{path}: not UTF-8 text") from None
+        out = _from_object(text, path, keep)
+        if out is not None:
+            return out
+    return _from_rows(iter_jsonl(path, "predictions file"), path, keep)
 
 
 def coerce_prediction(token: str, value) -> tuple[np.ndarray | None, list | None, str | None]:

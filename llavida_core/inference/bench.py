@@ -110,11 +110,12 @@ def answer_tokens(records: list[dict], encodings=("llama3", "qwen3")) -> dict:
 def _load_images(ds, record: dict, views, size) -> list:
     from PIL import Image
 
+    from llavida_core.images import load_rgb
+
     images = []
     for v in views:
-        with Image.open(ds.image_path(record, v)) as im:
-            im = im.convert("RGB")
-            images.append(im.resize(size, Image.BICUBIC) if size and im.size != tuple(size) else im)
+        im = load_rgb(ds.image_path(record, v))
+        images.append(im.resize(size, Image.BICUBIC) if size and im.size != tuple(size) else im)
     return images
 
 

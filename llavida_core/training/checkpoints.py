@@ -18,9 +18,14 @@ TRAINING_FILE = "llavida_training.json"
 def save_model(loaded, directory, *, backbone: str, data_options, stage: str, extra: dict | None = None,
                dtype: str | None = None):
     """Save a stage's model (``dtype``: cast the saved weights, None: as they are) with its training record
-    (``data_options``: the dataset's :class:`~llavida_core.data.options.BuildOptions`)."""
+    (``data_options``: the dataset's :class:`~llavida_core.data.options.BuildOptions`) and the sha256 of every
+    file beside it. ``directory`` is the stage's own: what a save cut short by a kill left there is removed."""
+    import shutil
+
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
+    if directory.exists():
+        shutil.rmtree(directory)
+    directory.mkdir(parents=True)
     model = loaded.model
     if hasattr(model, "merge_and_unload"):  # a LoRA model: save merged full weights (loadable as is)
         model = model.merge_and_unload()
@@ -29,37 +34,80 @@ def save_model(loaded, directory, *, backbone: str, data_options, stage: str, ex
     write_json(directory / TRAINING_FILE, {"backbone": backbone, "stage": stage,
                                            "data_options": data_options.model_dump(mode="json"),
                                            **(extra or {}),
-                                           "weights_sha256": weight_digests(directory)})
+                                           "weights_sha256": weight_digests(directory),
+                                           "files_sha256": file_digests(directory)})
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def _is_weights(path: Path) -> bool:
+    return path.suffix in (".safetensors", ".bin")
 
 
 def weight_digests(directory) -> dict[str, str]:
     """sha256 of each weight file (``*.safetensors``, ``*.bin``) of a saved model, by file name."""
-    import hashlib
+    return {p.name: _sha256(p) for p in sorted(Path(directory).iterdir()) if _is_weights(p) and p.is_file()}
 
-    out = {}
-    for path in sorted(Path(directory).iterdir()):
-        if path.suffix in (".safetensors", ".bin") and path.is_file():
-            with open(path, "rb") as f:
-                out[path.name] = hashlib.file_digest(f, "sha256").hexdigest()
-    return out
+
+def file_digests(directory) -> dict[str, str]:
+    """sha256 of every other file of a saved model (config, generation config, tokenizer, processor, chat
+    templates), by path relative to it; the training record itself is left out."""
+    root = Path(directory)
+    return {p.relative_to(root).as_posix(): _sha256(p) for p in sorted(root.rglob("*"))
+            if p.is_file() and p.name != TRAINING_FILE and not (p.parent == root and _is_weights(p))}
 
 
 def check_digests(model_dir) -> None:
-    """The weight files are the ones the stage saved (zeroed or swapped same-size files loaded silently)."""
+    """The files of a model a stage saved are the ones it saved: a changed, zeroed, swapped, missing or added
+    file is refused by name (they loaded silently). A training record without ``weights_sha256`` is refused
+    too; one from before ``files_sha256`` has its weights checked."""
     info = training_options(model_dir)
-    recorded = (info or {}).get("weights_sha256")
-    if not recorded:
-        return  # not saved by llavida, or by a version before the digests
-    now = weight_digests(model_dir)
-    for name, digest in recorded.items():
-        if now.get(name) != digest:
-            raise UserError(f"{Path(model_dir) / name}: does not match the sha256 recorded when it was saved "
-                            f"({TRAINING_FILE}): the file was changed or damaged; rerun the stage")
+    if info is None:
+        return  # not saved by llavida (e.g. a hub checkpoint): nothing to compare
+    where = Path(model_dir) / TRAINING_FILE
+    if not info.get("weights_sha256"):
+        raise UserError(f"{where}: no weights_sha256: the weights cannot be checked; rerun the stage that saved "
+                        f"this model")
+    _compare(model_dir, info["weights_sha256"], weight_digests(model_dir))
+    if "files_sha256" in info:
+        _compare(model_dir, info["files_sha256"], file_digests(model_dir))
+
+
+def _compare(model_dir, recorded: dict, now: dict) -> None:
+    for name in sorted(set(recorded) | set(now)):
+        path = Path(model_dir) / name
+        if name not in now:
+            raise UserError(f"{path}: recorded in {TRAINING_FILE} when the model was saved, but missing")
+        if name not in recorded:
+            raise UserError(f"{path}: not among the files recorded in {TRAINING_FILE} (added after the save)")
+        if now[name] != recorded[name]:
+            raise UserError(f"{path}: does not match the sha256 recorded when it was saved ({TRAINING_FILE}): "
+                            f"the file was changed or damaged; rerun the stage")
 
 
 def training_options(model_dir) -> dict | None:
+    """The model's training record (None when it has none), its fields checked: a record that is not an
+    object, or digests that are not ``{name: sha256}``, are one line, not a crash."""
     path = Path(model_dir) / TRAINING_FILE
-    return read_json(path) if path.is_file() else None
+    if not path.is_file():
+        return None
+    info = read_json(path, "training record")
+    if not isinstance(info, dict):
+        raise UserError(f"{path}: expected a JSON object, found {type(info).__name__}")
+    if not isinstance(info.get("data_options", {}), dict):
+        raise UserError(f"{path}: data_options is not an object")
+    for key in ("weights_sha256", "files_sha256"):
+        digests = info.get(key, {})
+        if not isinstance(digests, dict) or not all(
+                isinstance(k, str) and isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v)
+                for k, v in digests.items()):
+            raise UserError(f"{path}: {key} is not a mapping of file names to sha256 digests")
+    return info
 
 
 def check_options(model_dir, data_options) -> None:
@@ -113,3 +161,21 @@ def require_model_dir(path) -> Path:
     if not path.is_dir():
         raise UserError(f"model path not found: {path}")
     return path
+
+
+def backbone_of(model, given: str | None) -> str | None:
+    """The backbone to load ``model`` (a directory or hub id) with: the one its training record names (as
+    transformers' ``Auto*`` classes read ``config.json``), ``given`` when it has no record; a ``given`` that
+    differs from the record is one line, not a load of the weights into another family."""
+    if model is None or not Path(model).is_dir():
+        return given
+    info = training_options(model)
+    recorded = (info or {}).get("backbone")
+    if recorded is None:
+        return given
+    if not isinstance(recorded, str):
+        raise UserError(f"{Path(model) / TRAINING_FILE}: backbone is not a name")
+    if given is not None and given != recorded:
+        raise UserError(f"{Path(model) / TRAINING_FILE}: the model was trained as backbone {recorded!r}, not "
+                        f"--backbone {given!r}; leave --backbone out to use the model's own")
+    return recorded

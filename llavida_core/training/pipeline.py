@@ -3,7 +3,8 @@
 Each stage works in ``RUN/.partial/<dir>/`` (kept across a crash, so SFT resumes from its Trainer
 checkpoints there) and, on success, writes a ``COMPLETE`` marker into it and renames it to
 ``RUN/<dir>/``. A stage whose ``RUN/<dir>/COMPLETE`` exists is skipped; a final directory therefore only
-ever holds a finished stage. ``RUN/config.yaml`` holds the resolved config; rerunning a run directory with
+ever holds a finished stage, and one without the marker is not llavida's: refused before any stage runs,
+never removed. ``RUN/config.yaml`` holds the resolved config; rerunning a run directory with
 another config is an error naming the first differing key.
 
 Several processes (torchrun / accelerate launch): every rank runs every stage function; a stage that is
@@ -15,7 +16,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +23,8 @@ from typing import Any
 
 from llavida_core.config import DEFAULT_STAGES, STAGES, RunConfig, dump_yaml, read_run_config
 from llavida_core.errors import UserError
-from llavida_core.io import write_json, write_text
+from llavida_core.io import read_json, write_json, write_text
+from llavida_core.paths import refuse_symlink
 
 STAGE_DIRS = {"build": "dataset", "sft": "sft", "pairs": "pairs", "tpo": "tpo", "grpo": "grpo", "eval": "eval"}
 # Config sections each stage's output depends on (recorded in its marker).
@@ -38,7 +39,11 @@ STAGE_INPUTS = {
 # Inputs added after runs were made: in the digest only when set (not at their defaults), so the markers of
 # existing runs stay valid.
 LATER_INPUTS = {"pairs": ("rewards",), "tpo": ("rewards",), "eval": ("grpo", "rewards")}
+# What each stage reads from earlier ones: every tuple needs one of its stages complete or among those to run.
+NEEDS = {"sft": (("build",),), "pairs": (("build",), ("sft",)), "tpo": (("build",), ("sft",), ("pairs",)),
+         "grpo": (("build",), ("sft",)), "eval": (("build",),)}  # eval without a model stage: the baselines
 MARKER = "COMPLETE"
+SYNTHETIC_DIR = "synthetic"  # RUN/synthetic: the synthetic dataroot the build stage makes without --dataroot
 # Keys that change how a run is watched, not what it computes: a rerun may change them.
 WATCH_ONLY = (("sft", "report_to"), ("tpo", "report_to"), ("grpo", "report_to"))
 
@@ -83,9 +88,11 @@ def gather_merge(part: list) -> list:
 
 
 def parse_stages(text: str | None) -> list[str]:
-    if not text:
+    if text is None:
         return list(DEFAULT_STAGES)
     names = [s.strip() for s in text.split(",") if s.strip()]
+    if not names:  # `--stages ""` used to run the default stages, `--stages ,` none at all
+        raise UserError(f"--stages: give at least one stage of {', '.join(STAGES)}")
     bad = [s for s in names if s not in STAGES]
     if bad:
         raise UserError(f"--stages: unknown stage {bad[0]!r}; known: {', '.join(STAGES)}")
@@ -120,6 +127,13 @@ def config_digest(config: RunConfig, stage: str, *, version: int = 2) -> str:
         if value is not None or key not in later:
             part[key] = value
     return hashlib.sha256(json.dumps(part, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def check_replaceable(path: Path) -> None:
+    """``path`` is absent or a finished llavida stage (its marker): a folder without one is not llavida's."""
+    if (path.exists() or path.is_symlink()) and not (path / MARKER).is_file():
+        raise UserError(f"{path} exists and is not a finished llavida stage (no {MARKER} marker); move it away "
+                        f"or use another --output (llavida removes only what it wrote)")
 
 
 def first_difference(a: Any, b: Any, path: str = "") -> str | None:
@@ -179,21 +193,66 @@ class Pipeline:
 
         if self.ctx.run_dir.exists() and not self.ctx.run_dir.is_dir():
             raise UserError(f"--output {self.ctx.run_dir} is a file, not a run directory")
+        self.check_prerequisites(names)
         self.ctx.run_dir.mkdir(parents=True, exist_ok=True)
         lock = exclusive_lock(self.ctx.run_dir / ".lock", f"run directory {self.ctx.run_dir}") if is_main() \
             else nullcontext()
         with lock:
             return self._run(names, log)
 
+    def check_prerequisites(self, names: list[str]) -> None:
+        """Before anything is written: each stage to run finds what it reads (:data:`NEEDS`) complete in the run
+        directory or among ``names`` (``--stages eval`` into an empty directory failed inside eval, leaving
+        ``config.yaml`` and ``.partial/`` behind)."""
+        have = {n for n in STAGES if n in names or self.ctx.complete(n)}
+        for name in names:
+            missing = [] if self.ctx.complete(name) else [o for o in self._needs(name) if not have & set(o)]
+            if missing:
+                needs = " and ".join(o[0] if len(o) == 1 else f"one of {'/'.join(o)}" for o in missing)
+                raise UserError(f"--stages {','.join(names)}: the {name} stage needs {needs} (not complete in "
+                                f"{self.ctx.run_dir}, not among the stages to run); e.g. --stages "
+                                f"{','.join(self._with_needs(names, have))}")
+
+    def _needs(self, stage: str) -> list[tuple[str, ...]]:
+        """:data:`NEEDS` of ``stage`` among the stages this pipeline has (a build-only one needs nothing)."""
+        return [o for o in NEEDS.get(stage, ()) if set(o) & set(self.stages)]
+
+    def _with_needs(self, names: list[str], have: set[str]) -> list[str]:
+        """``names`` plus, transitively, the first stage of every need nothing satisfies (pipeline order)."""
+        wanted, todo = set(names), list(names)
+        while todo:
+            stage = todo.pop()
+            if self.ctx.complete(stage):
+                continue
+            for opts in self._needs(stage):
+                if not (have | wanted) & set(opts):
+                    wanted.add(opts[0])
+                    todo.append(opts[0])
+        return [s for s in STAGES if s in wanted]
+
+    def check_dirs(self, names: list[str]) -> None:
+        """Before any work: the folders the stages to run will create are absent or finished llavida stages
+        (a user's ``RUN/dataset/`` is never replaced), and ``.partial`` is no symlink planted there."""
+        todo = [n for n in names if not self.ctx.complete(n)]
+        partial = self.ctx.run_dir / ".partial"
+        for path in (partial, *(partial / STAGE_DIRS[n] for n in todo)):
+            refuse_symlink(path, "partial stage folder")
+        dirs = [STAGE_DIRS[n] for n in todo]
+        if "build" in todo and self.ctx.config.data.dataroot is None:
+            dirs.append(SYNTHETIC_DIR)
+        for d in dirs:
+            check_replaceable(self.ctx.run_dir / d)
+
     def _run(self, names: list[str], log: Callable[[str], None]) -> dict[str, str]:
+        self.check_dirs(names)
         self.write_config()
         barrier()
         status = {}
         for name in names:
             if self.ctx.complete(name):
-                marker = json.loads((self.ctx.final(name) / MARKER).read_text())
-                if marker.get("config") not in (config_digest(self.ctx.config, name),
-                                                config_digest(self.ctx.config, name, version=1)):
+                marker = read_json(self.ctx.final(name) / MARKER, "stage marker")
+                digests = (config_digest(self.ctx.config, name), config_digest(self.ctx.config, name, version=1))
+                if not isinstance(marker, dict) or marker.get("config") not in digests:
                     raise UserError(f"{self.ctx.final(name)}: made with another config; use a new --output")
                 log(f"[{name}] complete, skipped ({self.ctx.final(name)})")
                 status[name] = "skipped"
@@ -217,8 +276,9 @@ class Pipeline:
     def finish(self, name: str, work: Path) -> None:
         write_json(work / MARKER, {"stage": name, "config": config_digest(self.ctx.config, name)})
         final = self.ctx.final(name)
-        if final.exists():  # an incomplete leftover can only come from a manual edit; never a finished stage
-            shutil.rmtree(final)
+        if final.exists() or final.is_symlink():  # appeared while the stage ran: never replaced
+            raise UserError(f"{final} appeared while the {name} stage ran; move it away and rerun (the stage's "
+                            f"output is kept in {work})")
         os.replace(work, final)
         try:
             (self.ctx.run_dir / ".partial").rmdir()

@@ -148,7 +148,8 @@ def run_sft(ctx) -> None:
     seconds = time.perf_counter() - t0
     if not is_main():
         return
-    cands = checkpoints.checkpoint_dirs(trainer_dir)
+    # complete ones only: a kill mid-rotation leaves a half-deleted older one, which no uninterrupted run has
+    cands = [c for c in checkpoints.checkpoint_dirs(trainer_dir) if trl_seam.checkpoint_problem(c) is None]
     val = rt.samples("val", limit=cfg.sft.select_max_samples, subset=cfg.sft.select_subset) \
         if cfg.sft.select == "val_l2" else []
     selection = select_checkpoint(ctx, backbone, cands, val_samples=val, lora=cfg.sft.finetune != "full",

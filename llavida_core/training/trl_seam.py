@@ -177,13 +177,40 @@ def check_finite(loss, stage: str, step: int) -> None:
                         f"diverged: lower the learning rate or check the data")
 
 
+def check_finite_weights(model, stage: str, step: int) -> None:
+    """Stop the stage when a trainable weight is NaN or infinite after optimizer step ``step``: the loss check
+    sees such an update only at the next step's forward, and the last step of a stage has none (its garbage
+    weights were saved as the stage's model). One sum per tensor, accumulated in float32: no copy of the weights."""
+    sums = [p.detach().sum(dtype=torch.float32) for p in model.parameters() if p.requires_grad and p.numel()]
+    if sums and not bool(torch.isfinite(torch.stack([s.to(sums[0].device) for s in sums]).sum())):
+        from llavida_core.errors import UserError
+
+        raise UserError(f"{stage} step {step}: the weights are not finite after the update (a NaN or infinite "
+                        f"gradient); the weights diverged: lower the learning rate or check the data")
+
+
+class FiniteWeights(TrainerCallback):
+    """:func:`check_finite_weights` after every optimizer step, before the step's checkpoint is written."""
+
+    def __init__(self, stage: str):
+        self.stage = stage
+
+    def on_step_end(self, args, state, control, model=None, **kwargs):
+        if model is not None:
+            check_finite_weights(model, self.stage, state.global_step)
+
+
 class _GroupedOptimizerMixin:
     """``create_optimizer`` with one learning rate per module part (the paper's LLM / vision rates, from
-    :class:`LlavidaArguments`); ``module_keys`` (the backbone's) says which parameter is which part."""
+    :class:`LlavidaArguments`); ``module_keys`` (the backbone's) says which parameter is which part. Every
+    optimizer step's weights are checked finite (:class:`FiniteWeights`, named by ``stage``)."""
+
+    stage: str = "training"
 
     def __init__(self, *args, module_keys, **kwargs):
         super().__init__(*args, **kwargs)
         self.module_keys = module_keys
+        self.add_callback(FiniteWeights(self.stage))
 
     def create_optimizer(self, model=None):
         if self.optimizer is None:
@@ -198,6 +225,8 @@ class _GroupedOptimizerMixin:
 
 class WeightedSFTTrainer(_GroupedOptimizerMixin, Trainer):
     """Σ w·nll / Σ w over the global batch. Batches carry ``labels`` and ``loss_weights`` (unshifted)."""
+
+    stage = "SFT"
 
     loss_is_scaled_for_ga = True  # compute_loss divides by the Σw of the whole accumulated global batch
 
@@ -253,6 +282,8 @@ class WeightedSFTTrainer(_GroupedOptimizerMixin, Trainer):
 
 class PairwiseDPOTrainer(_GroupedOptimizerMixin, Trainer):
     """TPO: batches hold chosen rows then rejected rows, and ``ref_logps`` (B, 2) from the reference."""
+
+    stage = "TPO"
 
     loss_is_scaled_for_ga = False  # a mean over pairs; the Trainer divides by the accumulation steps
 
@@ -317,6 +348,7 @@ class OnlineGRPOTrainer(_GroupedOptimizerMixin, Trainer):
     a rollout is kept for μ steps and its sampling-time log-probs make the ratio of the clipped objective."""
 
     loss_is_scaled_for_ga = False  # a mean over answers; the Trainer divides by the accumulation steps
+    stage = "GRPO"
 
     def __init__(self, *args, rollout, reference=None, **kwargs):
         super().__init__(*args, **kwargs)
@@ -413,10 +445,15 @@ def train(trainer: Trainer, output_dir):
     Returns ``(TrainOutput, checkpoint resumed from or None)``."""
     import logging
 
+    from llavida_core.training.progress import use_stage_progress
+
+    use_stage_progress(trainer, getattr(trainer, "stage", "train").lower())
     resume = last_checkpoint(output_dir)
     if resume is None:
         return trainer.train(), None
     restore_weights(trainer.model, resume)
+    if trained_to_the_end(resume):
+        return finished_run(trainer, resume, output_dir), resume
     log = logging.getLogger("transformers.trainer")
     level = log.level
     log.setLevel(logging.ERROR)  # its own (failed) weight load warns about every key; weights are restored above
@@ -424,6 +461,38 @@ def train(trainer: Trainer, output_dir):
         return trainer.train(resume_from_checkpoint=resume), resume
     finally:
         log.setLevel(level)
+
+
+def trained_to_the_end(checkpoint) -> bool:
+    """The checkpoint is the run's last step (``global_step`` reached ``max_steps``): a kill after it was written
+    left nothing to train. ``Trainer.train(resume_from_checkpoint=...)`` would take one more, phantom step
+    (``max_steps + 1``, another checkpoint, another SFT selection than the uninterrupted run's)."""
+    import json
+    from pathlib import Path
+
+    state = json.loads((Path(checkpoint) / "trainer_state.json").read_text(encoding="utf-8"))
+    return 0 < int(state.get("max_steps") or 0) <= int(state["global_step"])
+
+
+def finished_run(trainer: Trainer, checkpoint, output_dir):
+    """What ``trainer.train()`` leaves after its last step, from that step's checkpoint: the state (step, log),
+    the weights (adapters too), the checkpoints the Trainer keeps (a kill may have come mid-rotation); nothing
+    is trained, so the output has no metrics."""
+    from pathlib import Path
+
+    from transformers.trainer_callback import TrainerState
+    from transformers.trainer_utils import TrainOutput, rotate_checkpoints
+
+    trainer.state = TrainerState.load_from_json(str(Path(checkpoint) / "trainer_state.json"))
+    if hasattr(trainer.model, "peft_config"):
+        from peft import set_peft_model_state_dict
+        from safetensors.torch import load_file
+
+        set_peft_model_state_dict(trainer.model, load_file(str(Path(checkpoint) / "adapter_model.safetensors")))
+    check_finite_weights(trainer.model, getattr(trainer, "stage", "training"), trainer.state.global_step)
+    if trainer.args.should_save:  # the main process, as the Trainer's own rotation
+        rotate_checkpoints(str(output_dir), trainer.args.save_total_limit)
+    return TrainOutput(trainer.state.global_step, None, {})
 
 
 def checkpoint_problem(path) -> str | None:

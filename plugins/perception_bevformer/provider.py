@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import hashlib
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Annotated, Any, ClassVar
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -42,17 +42,17 @@ HISTORY_OFFSETS_S = (2.0, 1.5, 1.0, 0.5)  # history steps before the current key
 class BEVFormerOptions(BaseModel):
     """Options of the ``bevformer`` provider (``--detections`` on the CLI sets ``detections``)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     detections: Path | None = Field(None, description="nuScenes detection-submission JSON (results_nusc.json)")
     score_threshold: float = Field(DEFAULT_SCORE_THRESHOLD, ge=0.0, le=1.0,
                                    description="keep detections with detection_score >= this")
     allow_missing: bool = Field(False, description="a sample missing from the file has no objects (counted) "
                                                    "instead of being an error")
-    max_age_s: float = Field(DEFAULT_MAX_AGE_S, ge=0.0, description="a track ends after this long unseen")
-    gates_m: dict[str, float] = Field(default_factory=lambda: dict(DEFAULT_GATES_M),
-                                      description="per-class matching gate (m per 0.5 s)")
-    history_tolerance_s: float = Field(0.25, gt=0.0, description="a track observation counts for a history "
+    max_age_s: float = Field(DEFAULT_MAX_AGE_S, ge=0.0, le=60.0, description="a track ends after this long unseen")
+    gates_m: dict[str, Annotated[float, Field(gt=0.0, le=1000.0)]] = Field(
+        default_factory=lambda: dict(DEFAULT_GATES_M), description="per-class matching gate (m per 0.5 s)")
+    history_tolerance_s: float = Field(0.25, gt=0.0, le=10.0, description="a track observation counts for a history "
                                                                   "step within this time of it")
 
     @field_validator("gates_m")

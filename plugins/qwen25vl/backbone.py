@@ -22,11 +22,14 @@ code calling the processor directly see the same token counts.
 
 from __future__ import annotations
 
+from pydantic import Field, model_validator
+
 from llavida_core.backbone import BackboneOptions, ModuleKeys
 from llavida_core.backbones.base import HFBackbone, HFLoadedBackbone
-from llavida_core.backbones.pooling import resolve_tiler, tiler_token_budget
+from llavida_core.backbones.pooling import BUILTIN_TILERS, merged_pixel_budget
 from llavida_core.backbones.tokenizer import qwen2_tokenizer
 from llavida_core.template import ChatTemplate
+from llavida_core.tiler import Tiler
 
 PATCH_PIXELS = 14
 MERGE_PIXELS = 28  # 14 px patches merged 2x2
@@ -68,8 +71,15 @@ class QwenChatTemplate(ChatTemplate):
 
 
 class QwenOptions(BackboneOptions):
-    view_pixels: int = 336  # side of one tiler view; T = (view_pixels / 14)**2 anchors the token budget
-    min_pixels: int = 56 * 56
+    # side of one tiler view; T = (view_pixels / 14)**2 anchors the token budget (28 px: one merged token)
+    view_pixels: int = Field(336, ge=MERGE_PIXELS, le=4096)
+    min_pixels: int = Field(56 * 56, ge=MERGE_PIXELS**2, le=4096 * 4096)
+
+    @model_validator(mode="after")
+    def _budget(self):
+        if isinstance(self.tiler, Tiler) or self.tiler in BUILTIN_TILERS:  # another plugin's: checked at load
+            merged_pixel_budget(self.tiler, self.view_pixels, self.min_pixels)
+        return self
 
 
 PRESETS = {
@@ -143,9 +153,8 @@ class Qwen25VL(HFBackbone):
     # ------------------------------------------------------------ tiler → pixel budget
     def pixel_budget(self, options: QwenOptions) -> tuple[int, int]:
         """``(min_pixels, max_pixels)`` of the image processor under the options' tiler."""
-        view_tokens = (options.view_pixels // PATCH_PIXELS) ** 2
-        budget = tiler_token_budget(resolve_tiler(options.tiler), view_tokens)
-        return options.min_pixels, budget * MERGE_PIXELS**2
+        return merged_pixel_budget(options.tiler, options.view_pixels, options.min_pixels, patch=PATCH_PIXELS,
+                                   merge=MERGE_PIXELS)
 
     def real_image_inputs(self, config: dict, images: list, options: QwenOptions):
         from types import SimpleNamespace

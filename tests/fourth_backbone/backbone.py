@@ -6,9 +6,11 @@ paper's tiler sets a token budget (``max_pixels``) and no extra pooling is added
 
 from __future__ import annotations
 
+from pydantic import Field
+
 from llavida_core.backbone import BackboneOptions, ModuleKeys
 from llavida_core.backbones.base import HFBackbone
-from llavida_core.backbones.pooling import resolve_tiler, tiler_token_budget
+from llavida_core.backbones.pooling import merged_pixel_budget
 from llavida_core.backbones.tokenizer import QWEN2_SPLIT_REGEX, train_bpe
 from llavida_core.template import ChatTemplate
 
@@ -39,7 +41,7 @@ class Qwen2VLTemplate(ChatTemplate):
 
 
 class Qwen2VLOptions(BackboneOptions):
-    view_pixels: int = 336
+    view_pixels: int = Field(336, ge=28, le=4096)  # one merged token is 28 px
 
 
 PRESETS = {
@@ -87,7 +89,7 @@ class Qwen2VL(HFBackbone):
         return Qwen2VLForConditionalGeneration
 
     def _max_pixels(self, options) -> int:
-        return tiler_token_budget(resolve_tiler(options.tiler), (options.view_pixels // 14) ** 2) * 28**2
+        return merged_pixel_budget(options.tiler, options.view_pixels, 56 * 56)[1]
 
     def prepare_processor(self, processor, options):
         from transformers.image_utils import SizeDict
