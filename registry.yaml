@@ -13,6 +13,8 @@ plugins:
       - {kind: reward, name: l2}
       - {kind: reward, name: collision}
       - {kind: reward, name: format}
+      - {kind: reward, name: drivable}
+      - {kind: reward, name: pdms}
   llava_next:
     module: llavida_plugins.llava_next
     provides:

@@ -8,6 +8,7 @@ reward is a weighted sum of plugins (``rewards: [{name: l2, weight: 1.0}, {name:
 from __future__ import annotations
 
 import abc
+import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -26,11 +27,13 @@ class Target:
     gt_mask: np.ndarray
     record: dict = field(default_factory=dict)
     occupancy: dict[str, np.ndarray] = field(default_factory=dict)
+    map: object = None  # a SampleMap (llavida_core/evaluation/map_metrics.py) when a reward ``needs_map``
 
 
 class Reward(abc.ABC):
     name: ClassVar[str]
     needs_occupancy: ClassVar[bool] = False
+    needs_map: ClassVar[bool] = False  # the sample's map GT (boundary lines, drivable area) in ``Target.map``
 
     @abc.abstractmethod
     def score(self, answer: ParsedAnswer, target: Target) -> float | None:
@@ -110,13 +113,19 @@ class FormatReward(Reward):
 
 @dataclass
 class ComposedReward:
-    """Σ weight · reward over the terms; ``None`` when any term cannot score the answer."""
+    """Σ weight · reward over the terms; ``None`` when any term cannot score the answer. ``plugins``: the plugin
+    of each term (named when a term misbehaves)."""
 
     terms: list[tuple[Reward, float]]
+    plugins: list[str | None] = field(default_factory=list)
 
     @property
     def needs_occupancy(self) -> bool:
         return any(r.needs_occupancy for r, _ in self.terms)
+
+    @property
+    def needs_map(self) -> bool:
+        return any(r.needs_map for r, _ in self.terms)
 
     @property
     def names(self) -> list[str]:
@@ -124,12 +133,36 @@ class ComposedReward:
 
     def score(self, answer: ParsedAnswer, target: Target) -> float | None:
         total = 0.0
-        for reward, weight in self.terms:
-            s = reward.score(answer, target)
-            if s is None or not np.isfinite(s):
+        for i, (reward, weight) in enumerate(self.terms):
+            s = self._term(i, reward, answer, target)
+            if s is None:
                 return None
-            total += weight * float(s)
+            total += weight * s
+        if not math.isfinite(total):
+            from llavida_core.errors import UserError
+
+            raise UserError(f"rewards: the weighted sum of {', '.join(self.names)} is {total} (not finite)")
         return total
+
+    def _term(self, i: int, reward: Reward, answer: ParsedAnswer, target: Target) -> float | None:
+        """One term's score: a finite float or None; anything else (NaN, a string, an exception) is a one-line
+        error naming the reward and its plugin (a NaN used to read as "unscorable" and rank silently)."""
+        from llavida_core.errors import PluginError, brief_repr, error_summary
+
+        plugin = self.plugins[i] if i < len(self.plugins) else None
+        where = f"reward {reward.name!r}" + (f" (plugin {plugin!r})" if plugin else "")
+        try:
+            value = reward.score(answer, target)
+        except Exception as err:
+            raise PluginError(f"{where}: score() raised {error_summary(err)}") from err
+        if value is None:
+            return None
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+            raise PluginError(f"{where}: score() returned {brief_repr(value)} ({type(value).__name__}); a reward "
+                              f"is a finite float or None")
+        if not math.isfinite(float(value)):
+            raise PluginError(f"{where}: score() returned {float(value)}; a reward is a finite float or None")
+        return float(value)
 
     def distance(self, answer: ParsedAnswer, target: Target) -> float | None:
         """Minus the score: TPO's ranking (lower is better). With ``l2`` alone this is the paper's d."""
@@ -137,8 +170,28 @@ class ComposedReward:
         return None if s is None else -s
 
 
+def _configured(registry, name: str, options: dict | None) -> tuple[Reward, str | None]:
+    """The registered reward ``name`` with ``options`` (None: as registered) and its plugin; a ``configure`` that
+    raises or returns no Reward is one line naming the plugin."""
+    from llavida_core.errors import PluginError, UserError, brief_repr, error_summary
+
+    reward, plugin = registry.reward(name), registry.plugin_of("reward", name)
+    if options is None:
+        return reward, plugin
+    where = f"reward {name!r} (plugin {plugin!r})"
+    try:
+        configured = reward.configure(options)
+    except UserError:
+        raise  # already the plugin's own one-line answer to bad options
+    except Exception as err:
+        raise PluginError(f"{where}: configure() raised {error_summary(err)}") from err
+    if not isinstance(configured, Reward):
+        raise PluginError(f"{where}: configure() returned {brief_repr(configured)}; expected a Reward")
+    return configured, plugin
+
+
 def compose(registry, terms, default: str = "l2") -> ComposedReward:
     """The run's reward from the config's ``rewards`` terms (``[]``: ``default`` alone, weight 1)."""
-    if not terms:
-        return ComposedReward([(registry.reward(default), 1.0)])
-    return ComposedReward([(registry.reward(t.name).configure(dict(t.options)), float(t.weight)) for t in terms])
+    chosen = [(default, 1.0, None)] if not terms else [(t.name, float(t.weight), dict(t.options)) for t in terms]
+    configured = [(_configured(registry, name, options), weight) for name, weight, options in chosen]
+    return ComposedReward([(r, w) for (r, _), w in configured], [p for (_, p), _ in configured])

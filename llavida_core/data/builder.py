@@ -12,15 +12,16 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from llavida_core.answer import parse_answer
+from llavida_core.data import map_expansion
 from llavida_core.data import occupancy as occ
-from llavida_core.data.ego import CanPoses, ego_future, ego_history, mission_goal
+from llavida_core.data.ego import CanPoses, check_state, ego_future, ego_history, mission_goal
 from llavida_core.data.meta_actions import meta_actions
 from llavida_core.data.npz import save_arrays, write_npz
 from llavida_core.data.nuscenes_reader import CAMERAS, NuScenesReader, SceneData
@@ -35,13 +36,16 @@ from llavida_core.data.reasoning import (
 )
 from llavida_core.errors import UserError
 from llavida_core.geometry import yaw_from_quat
+from llavida_core.guard import answer_markup
 from llavida_core.io import read_json, write_json, write_jsonl
-from llavida_core.perception import select_key_objects, selection_radius
-from llavida_core.prompts import conversation, ego_text, prediction_text
+from llavida_core.paths import is_atomic_leftover
+from llavida_core.perception import check_objects, select_key_objects, selection_radius
+from llavida_core.prompts import PromptOptions, conversation, ego_text, prediction_text, sample_text
 
 # 2: the options nested (data/options.py) and written with model_dump; 1 is still read (data/dataset.py).
 SCHEMA_VERSION = 2
 SPLITS = ("train", "val")
+MAX_WORKERS = 256
 
 
 def is_direct(sample_token: str, seed: int, ratio: float) -> bool:
@@ -133,20 +137,59 @@ def _fingerprint(dataroot: Path, version: str, split: str, options: BuildOptions
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
-def _prepare_output(output: Path, fingerprint: str, overwrite: bool) -> None:
-    state = output / ".cache" / "build.json"
+def _state_file(output: Path) -> Path:
+    return output / ".cache" / "build.json"
+
+
+def _check_foreign(output: Path) -> None:
+    """An output that holds no build must be empty (a kill may leave a temporary file of the state)."""
+    if _state_file(output).is_file() or not output.is_dir():
+        return
+    for entry in output.iterdir():
+        cache = entry.name == ".cache" and entry.is_dir() and not entry.is_symlink()
+        if not cache or any(not (f.is_file() and is_atomic_leftover(f.name)) for f in entry.iterdir()):
+            raise UserError(f"output folder is not empty and holds no llavida build: {entry} is not llavida's "
+                            f"(--overwrite replaces only a build); choose an empty --output")
+
+
+def _prepare_output(output: Path, fingerprint: str, overwrite: bool, scenes: dict[str, list[str]]) -> None:
+    """Record the build's inputs and the scenes whose files it will write (what ``--overwrite`` may remove)."""
+    state = _state_file(output)
     if state.is_file():
-        old = read_json(state, "build state").get("fingerprint")
-        if old != fingerprint:
+        old = read_json(state, "build state")
+        if not isinstance(old, dict):
+            raise UserError(f"{state}: not a build state")
+        if old.get("fingerprint") != fingerprint:
             if not overwrite:
                 raise UserError(f"{output} holds a build with other inputs or options; pass --overwrite "
                                 f"(or choose another --output)")
-            for sub in ("records", "gt", ".cache/scenes"):
-                shutil.rmtree(output / sub, ignore_errors=True)
-            (output / "metadata.json").unlink(missing_ok=True)
-    elif output.exists() and any(output.iterdir()) and not overwrite:
-        raise UserError(f"output folder is not empty and holds no build: {output}")
-    write_json(state, {"fingerprint": fingerprint})
+            _remove_build(output, old)
+    write_json(state, {"fingerprint": fingerprint, "scenes": scenes})
+
+
+def _remove_build(output: Path, state: dict) -> None:
+    """Remove the records, GT and scene markers of the build in ``output``; refused (nothing removed) when
+    ``records/`` or ``gt/`` hold a file the build did not write."""
+    from llavida_core.paths import foreign_entry, remove_own_tree
+
+    planned = state.get("scenes")
+    scenes = {(sp, n) for sp, names in planned.items() if isinstance(names, list) for n in names} \
+        if isinstance(planned, dict) else set()
+    # builds made before the state listed its scenes: the scene markers
+    scenes |= {(m.parent.name, m.stem) for m in (output / ".cache" / "scenes").glob("*/*")
+               if m.suffix in (".json", ".npz")}
+    owned = {f"gt/{sp}.npz" for sp in SPLITS} | {f"gt/map_{sp}.npz" for sp in SPLITS} | \
+        {f"records/{sp}/{n}.jsonl" for sp, n in scenes}
+    foreign = foreign_entry(output, owned, {"records", "gt", *(f"records/{sp}" for sp in SPLITS)})
+    meta = output / "metadata.json"
+    if foreign is None and (meta.is_symlink() or meta.is_dir()):
+        foreign = meta
+    if foreign is not None:
+        raise UserError(f"--overwrite: {foreign} was not written by a llavida build; move it away (nothing was "
+                        f"removed)")
+    for sub in ("records", "gt", ".cache/scenes"):
+        remove_own_tree(output / sub, "build folder")
+    meta.unlink(missing_ok=True)
 
 
 # ---------------------------------------------------------------- one scene
@@ -181,6 +224,8 @@ def _extract_records(sd: SceneData, reader: NuScenesReader, options: BuildOption
     yaw_kf = yaw_from_quat(np.array([k.ego_pose["rotation"] for k in kfs], dtype=np.float64))
     pos_kf = np.array([k.ego_pose["translation"][:2] for k in kfs], dtype=np.float64)
     speed_kf = np.array([sd.poses.speed(t) for t in t_kf])
+    for kf, v in zip(kfs, speed_kf):  # the meta-actions' speeds come from the poses, whatever the state's source
+        check_state(v, 0.0, 0.0, f"{reader.dataroot / reader.version / 'ego_pose.json'}: poses at sample {kf.token}")
     records, kept = [], []
     for i, kf in enumerate(kfs):
         fut, fut_mask = ego_future(l2g, i)
@@ -189,17 +234,13 @@ def _extract_records(sd: SceneData, reader: NuScenesReader, options: BuildOption
             continue
         hist, hist_mask = ego_history(l2g, i)
         goal = mission_goal(fut, fut_mask, options.mission_threshold_m)
-        if isinstance(sd.can, CanPoses):
-            speed, acc, yaw_rate = sd.can.state(kf.timestamp)
-            source = "can_bus"
-        else:
-            t = t_kf[i]
-            speed, acc, yaw_rate, source = sd.poses.speed(t), sd.poses.acceleration(t), sd.poses.yaw_rate(t), "poses"
-            stats.state_from_poses += 1
+        speed, acc, yaw_rate, source = _ego_state(sd, reader, kf, t_kf[i])
+        stats.state_from_poses += source == "poses"
         n_valid = min(7, n_kf - i)
         pad = np.arange(i, i + 7).clip(max=n_kf - 1)
         per, cum, m_mask = meta_actions(yaw_kf[pad], speed_kf[pad], pos_kf[pad], n_valid, options.thresholds)
-        objs = provider.objects(ctx, kf.token)
+        objs = check_objects(provider.objects(ctx, kf.token),
+                             f"perception {getattr(provider, 'name', type(provider).__name__)!r}: sample {kf.token}")
         key = select_key_objects(objs, speed, l0=options.l0, kappa=options.kappa, max_objects=options.max_objects)
         if options.check_images:
             for ch in CAMERAS:
@@ -218,6 +259,18 @@ def _extract_records(sd: SceneData, reader: NuScenesReader, options: BuildOption
         })
         kept.append(i)
     return records, kept
+
+
+def _ego_state(sd: SceneData, reader: NuScenesReader, kf, t: float) -> tuple[float, float, float, str]:
+    """(speed, acceleration, yaw rate, source) of a keyframe: CAN bus when the scene has it, else the poses."""
+    if isinstance(sd.can, CanPoses):
+        speed, acc, yaw_rate = sd.can.state(kf.timestamp)
+        source, where = "can_bus", reader.dataroot / "can_bus" / f"{sd.name}_pose.json"
+    else:
+        speed, acc, yaw_rate = sd.poses.speed(t), sd.poses.acceleration(t), sd.poses.yaw_rate(t)
+        source, where = "poses", reader.dataroot / reader.version / "ego_pose.json"
+    check_state(speed, acc, yaw_rate, f"{where}: state at sample {kf.token}")
+    return speed, acc, yaw_rate, source
 
 
 def _scene_gt(sd: SceneData, records: list[dict], kept: list[int]) -> dict[str, np.ndarray]:
@@ -272,8 +325,29 @@ def _render_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions
         rec["direct"] = direct
         stats.direct += direct
         rec["conversations"] = conversation(rec, prompt_opts)
+        _check_rendered(rec, prompt_opts)
         out.append(rec)
     return out
+
+
+GOLD_TOLERANCE_M = 0.0051  # answers write waypoints to the centimetre
+
+
+def _check_rendered(rec: dict, options: PromptOptions) -> None:
+    """The last guard, whatever a text's source: the per-sample prompt text holds no answer markup, and the gold
+    answer parses back to the record's own trajectory and actions (a planted one would be read first)."""
+    where = f"sample {rec['sample_token']} (scene {rec['scene_name']})"
+    found = answer_markup(sample_text(rec, options))
+    if found is not None:
+        raise UserError(f"{where}: its prompt text holds answer markup {found!r}")
+    parsed = parse_answer(rec["conversations"][-1]["content"][0]["text"])
+    want = [list(p) for p in rec["meta_actions"]] if options.ablations.meta_action else None
+    got = [list(p) for p in parsed.meta_actions] if parsed.meta_actions else None
+    if not parsed.ok or np.abs(parsed.trajectory - np.asarray(rec["ego_future"])).max() > GOLD_TOLERANCE_M \
+            or got != want:
+        raise UserError(f"{where}: its gold answer does not parse back to its own trajectory and actions "
+                        f"({parsed.reason or 'other values'}); a text from the tables, the perception or the "
+                        f"annotator holds answer markup")
 
 
 # ---------------------------------------------------------------- the build
@@ -308,6 +382,7 @@ class _Job:
     provider: object
     annotator: Annotator
     output: Path
+    maps: map_expansion.MapSet | None = None  # None: the dataroot has no map expansion
 
 
 _JOB: _Job | None = None  # set before forking workers
@@ -315,6 +390,10 @@ _JOB: _Job | None = None  # set before forking workers
 
 def _paths(output: Path, sp: str, name: str) -> tuple[Path, Path]:
     return output / ".cache" / "scenes" / sp / f"{name}.json", output / "records" / sp / f"{name}.jsonl"
+
+
+def _map_part(output: Path, sp: str, name: str) -> Path:
+    return output / ".cache" / "scenes" / sp / f"{name}.map.npz"
 
 
 def _build_scene(item: tuple[str, dict]) -> dict:
@@ -331,6 +410,11 @@ def _build_scene(item: tuple[str, dict]) -> dict:
     t1 = time.perf_counter()
     write_jsonl(rec_file, records)
     save_arrays(marker.with_suffix(".npz"), gt)
+    t1 = timer.add("writing", t1)
+    if job.maps is not None:
+        map_expansion.save_scene_part(_map_part(job.output, sp, scene["name"]), job.maps[sd.location], sd,
+                                      gt["tokens"])
+        t1 = timer.add("map", t1)
     delta = AnnotatorStats(**{k: getattr(job.annotator.stats, k) - getattr(before, k) for k in vars(before)})
     write_json(marker, {"stats": vars(stats), "annotator": vars(delta)})  # written last: the scene is complete
     timer.add("writing", t1)
@@ -361,11 +445,12 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
     options = options or BuildOptions()
     if split not in ("all", *SPLITS):
         raise UserError(f"--split must be train, val or all, not {split!r}")
-    if workers < 1:
-        raise UserError(f"--workers must be at least 1, got {workers}")
+    if not 1 <= workers <= MAX_WORKERS:  # each is a forked process: 10**6 would fork until the machine gives out
+        raise UserError(f"--workers must be in 1..{MAX_WORKERS}, got {workers}")
     timer = _Timer()
     t_start = t0 = time.perf_counter()
     output = Path(output).resolve()
+    _check_foreign(output)  # before the tables load
     if registry is None:
         from llavida_core.plugins import load_registry
 
@@ -374,16 +459,22 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
     reader = NuScenesReader(dataroot, version)
     splits = reader.scene_splits()
     timer.add("table_load", t0)
-    _prepare_output(output, _fingerprint(reader.dataroot, version, split, options), overwrite)
+    selected = list(SPLITS) if split == "all" else [split]
+    _prepare_output(output, _fingerprint(reader.dataroot, version, split, options), overwrite,
+                    {sp: [sc["name"] for sc in splits[sp]] for sp in selected})
     recorded = options
     if options.annotator == "openai" and workers > 1:  # the rate limit is per process: share it out
         options = options.model_copy(update={"openai": options.openai.model_copy(
             update={"requests_per_minute": options.openai.requests_per_minute / workers})})
     annotator = _make_annotator(options, output)
-    selected = list(SPLITS) if split == "all" else [split]
     work = [(sp, scene) for sp in selected for scene in splits[sp]]
-    todo = [(sp, sc) for sp, sc in work if not all(p.is_file() for p in _paths(output, sp, sc["name"]))]
-    _JOB = _Job(reader, options, provider, annotator, output)
+    t0 = time.perf_counter()
+    maps = map_expansion.open_maps(reader.dataroot, reader.nusc.log, reader.dataroot / version / "log.json")
+    timer.add("map_load", t0)
+    # a scene built before its map part existed (or before the expansion was downloaded) is built again
+    todo = [(sp, sc) for sp, sc in work if not all(p.is_file() for p in _paths(output, sp, sc["name"]))
+            or (maps is not None and not _map_part(output, sp, sc["name"]).is_file())]
+    _JOB = _Job(reader, options, provider, annotator, output, maps)
     try:
         _run_scenes(todo, workers, progress, timer)
     finally:
@@ -395,7 +486,14 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
     for sp in selected:
         files = [output / ".cache" / "scenes" / sp / f"{s['name']}.npz" for s in splits[sp]]
         _assemble_gt(output / "gt" / f"{sp}.npz", files)
+        map_file = output / "gt" / f"map_{sp}.npz"
+        if maps is None:
+            map_file.unlink(missing_ok=True)  # of an earlier build with the expansion
+        else:
+            map_expansion.assemble(map_file, [_map_part(output, sp, s["name"]) for s in splits[sp]],
+                                   output / "gt" / f"{sp}.npz")
     metadata = _metadata(reader, version, recorded, provider, annotator, selected, split_stats, annot_stats)
+    metadata["map"] = maps.describe() if maps is not None else None
     write_json(output / "metadata.json", metadata)
     timer.add("writing", t1)
     # requests and cache hits of this run only (a resumed scene cost nothing now)

@@ -1,6 +1,7 @@
-"""Built-in plugin `core`: the image tilers and the `l2`, `collision` and `format` rewards."""
+"""Built-in plugin `core`: the image tilers and the `l2`, `collision`, `format`, `drivable` and `pdms` rewards."""
 
 from llavida_core.hookspecs import hookimpl
+from llavida_core.map_rewards import DrivableReward, PDMSReward
 from llavida_core.reward import CollisionReward, FormatReward, L2Reward
 from llavida_core.tiler import IDENTITY_TILER, PAPER_TILER
 
@@ -16,3 +17,5 @@ def register_rewards(register):
     register(L2Reward())
     register(CollisionReward())
     register(FormatReward())
+    register(DrivableReward())
+    register(PDMSReward())

@@ -13,7 +13,10 @@ import os
 import shutil
 from pathlib import Path
 
+from llavida_core.bounds import MAX_SEED
 from llavida_core.errors import UserError
+from llavida_core.io import exclusive_lock
+from llavida_core.paths import remove_own_tree
 
 VERSIONS = ("v1.0-mini", "v1.0-trainval")
 SCRIPTS_FILE = "llavida_scripts.json"
@@ -76,6 +79,13 @@ def _check_output(root: Path, version: str, options: dict) -> None:
     table_dir = root / version
     if table_dir.exists() and not (table_dir / SCRIPTS_FILE).is_file():
         raise UserError(f"{table_dir} exists and was not written by synth-nuscenes; refusing to overwrite it")
+    # samples/, can_bus/, maps/ of a real dataroot share our file names: write only into an empty folder, one
+    # holding a synthetic set (a table folder with its scripts) or our staging folder (a killed run)
+    ours = any((root / v / SCRIPTS_FILE).is_file() for v in VERSIONS) or any(root.glob(_STAGE.format(version="*")))
+    first = next(iter(sorted(root.iterdir())), None)
+    if first is not None and not ours:
+        raise UserError(f"--output {root} holds files synth-nuscenes did not write ({first}); refusing to overwrite "
+                        f"them; choose an empty folder")
     for other in VERSIONS:
         marker = root / other / SCRIPTS_FILE
         if other != version and marker.is_file():
@@ -93,8 +103,8 @@ def _validate(scenes: int, version: str, seed: int, density: int, image_size, jp
         raise UserError(f"--version must be one of {', '.join(VERSIONS)}, got {version!r}")
     if not isinstance(scenes, int) or scenes < 1:
         raise UserError(f"--scenes must be a positive integer, got {scenes!r}")
-    if not isinstance(seed, int) or seed < 0:
-        raise UserError(f"--seed must be a non-negative integer, got {seed!r}")
+    if not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise UserError(f"--seed must be an integer in 0..{MAX_SEED}, got {seed!r}")
     if not isinstance(density, int) or not 0 <= density <= 500:
         raise UserError(f"--density must be an integer in 0..500, got {density!r}")
     w, h = image_size
@@ -115,9 +125,8 @@ def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 
     ``render_cameras`` (e.g. ``("CAM_FRONT",)``): draw only these cameras; the others get one blank
     sky-and-ground image each (rendering is most of the time; a front-view dataset never reads them).
     """
-    from llavida_core.data.synth import scenario, writer
-    from llavida_core.data.synth.rig import CAMERA_CHANNELS, LIDAR_CHANNEL
-    from llavida_core.data.synth.tables import TableWriter, static_tables
+    from llavida_core.data.synth import writer
+    from llavida_core.data.synth.rig import CAMERA_CHANNELS
 
     _validate(scenes, version, seed, density, image_size, jpeg_quality)
     root = Path(output)
@@ -135,11 +144,23 @@ def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 
     opts = writer.Options(version=version, seed=seed, density=density, width=int(image_size[0]),
                           height=int(image_size[1]), images=bool(images), jpeg_quality=int(jpeg_quality),
                           render_cameras=render_cameras)
+    real = root.resolve()
+    with exclusive_lock(real.parent / f".{real.name}.lock", f"synthetic dataroot {root}", remove=True):
+        _check_output(root, version, options)  # again under the lock: another run may have written meanwhile
+        return _write_root(root, names, opts, options, progress)
 
+
+def _write_root(root: Path, names: list[tuple[str, str]], opts, options: dict, progress: bool) -> dict:
+    """Stage the tables, images, CAN bus and maps in ``root/.llavida-synth-<version>.tmp``, then commit them."""
+    from llavida_core.data.synth import maps, scenario, writer
+    from llavida_core.data.synth.rig import CAMERA_CHANNELS, LIDAR_CHANNEL
+    from llavida_core.data.synth.tables import TableWriter, static_tables
+
+    version, seed, density = opts.version, opts.seed, opts.density
     stage = root / _STAGE.format(version=version)
-    if stage.exists():
-        shutil.rmtree(stage)
+    remove_own_tree(stage, "synthesis staging folder")
     stage.mkdir()
+    committing = False  # a commit cut short keeps the staging folder: it marks root's files as ours
     try:
         tables = TableWriter(stage / version)
         channels = [(c, "camera") for c in CAMERA_CHANNELS] + [(LIDAR_CHANNEL, "lidar")]
@@ -152,22 +173,30 @@ def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 
 
             iterator = tqdm(names, desc="synth-nuscenes", unit="scene", disable=None)
         try:
+            roads = []
             for index, (name, split) in enumerate(iterator):
                 scene = scenario.make_scene(name, index, seed, density)
                 entries[name] = writer.write_scene(scene, split, opts, tables, stage)
+                roads.append((entries[name]["location"], maps.road_geometry(name, scene.road, scene.ego.s)))
         except BaseException:
             tables.abort()
             raise
         _write_maps(tables, stage, entries)
+        for other in VERSIONS:  # one expansion serves every version of the root
+            if other != version and (root / other / SCRIPTS_FILE).is_file():
+                roads += maps.earlier_geometries(root, other, seed)
+        maps.write_expansion(stage, roads)
         counts = tables.counts()
         tables.close()
         scripts = {"schema_version": 1, "generator": "llavida synth-nuscenes", "options": options,
                    "keyframe_dt_s": scenario.KEYFRAME_DT, "times": "seconds after the scene's first keyframe",
                    "scenes": entries}
         (stage / version / SCRIPTS_FILE).write_text(json.dumps(scripts, indent=1) + "\n", encoding="utf-8")
+        committing = True
         n_files, n_bytes = _commit(stage, root, version)
+        committing = False
     finally:
-        if stage.exists():
+        if stage.exists() and not committing:
             shutil.rmtree(stage, ignore_errors=True)
     return _summary(root, version, seed, density, entries, counts, n_files, n_bytes)
 
@@ -230,11 +259,9 @@ def _commit(stage: Path, root: Path, version: str) -> tuple[int, int]:
         n_bytes += fn.stat().st_size
         n_files += 1
     old = root / f".{version}.old"
-    if old.exists():
-        shutil.rmtree(old)
+    remove_own_tree(old, "previous table folder")
     if table_dir.exists():
         os.replace(table_dir, old)
     os.replace(stage / version, table_dir)
-    if old.exists():
-        shutil.rmtree(old)
+    remove_own_tree(old, "previous table folder")
     return n_files, n_bytes

@@ -544,12 +544,19 @@ def _sample_agent(kind: str, rng, script: Script):
     return category, d, speed, yaw_offset, moving
 
 
-def make_scene(name: str, template_index: int, seed: int, density: int) -> Scene:
+def make_drive(name: str, template_index: int, seed: int):
+    """The script, road and ego of a scene: the first draws of its random stream, which is returned too
+    (the map of a set written earlier is rebuilt from these alone)."""
     number = int(name[-4:])
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), number, template_index]))
     template = TEMPLATES[template_index % len(TEMPLATES)]
     script = template(rng)
     road, ego, phases, offsets = simulate_ego(script, rng)
+    return rng, script, road, ego, phases, offsets
+
+
+def make_scene(name: str, template_index: int, seed: int, density: int) -> Scene:
+    rng, script, road, ego, phases, offsets = make_drive(name, template_index, seed)
     agents, notes = place_agents(script, road, ego, offsets, density, rng)
     return Scene(name=name, template=script.template, road=road, ego=ego, agents=agents, phases=phases,
                  script=script, offsets=offsets, notes=notes)
