@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "llavida_core.commands.synth_cmd",
     "llavida_core.commands.predict_cmd",
     "llavida_core.commands.bench_inference_cmd",
+    "llavida_core.commands.config_cmd",
 )
 
 
@@ -52,6 +53,23 @@ def get_registry(ctx: typer.Context):
     return root.obj.registry
 
 
+def version_text() -> str:
+    """``llavida X.Y.Z`` (the installed distribution's version) and the Python it runs on."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        number = version("llavida")
+    except PackageNotFoundError:  # a checkout on sys.path, not installed
+        number = "unknown (not installed)"
+    return f"llavida {number} (Python {sys.version.split()[0]})"
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(version_text())
+        raise typer.Exit()
+
+
 def make_app(registry=None) -> typer.Typer:
     """Build the CLI. ``registry`` (a :class:`llavida_core.plugins.Registry`) is for tests."""
     app = typer.Typer(name="llavida", no_args_is_help=True, add_completion=False,
@@ -61,7 +79,9 @@ def make_app(registry=None) -> typer.Typer:
     @app.callback()
     def _root(ctx: typer.Context,
               disable_plugin: list[str] = typer.Option([], "--disable-plugin", help="Do not load this plugin (repeatable)."),
-              trace_plugins: bool = typer.Option(False, "--trace-plugins", help="Trace every hook call to stderr.")):
+              trace_plugins: bool = typer.Option(False, "--trace-plugins", help="Trace every hook call to stderr."),
+              version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+                                           help="Print llavida's version and exit.")):
         ctx.obj = AppState(disabled=list(disable_plugin), trace=trace_plugins, _registry=registry)
 
     for module in COMMAND_MODULES:

@@ -98,7 +98,7 @@ def objective_stages(text: str | None, stages: str | None) -> tuple[list[str] | 
 
 
 def parse_ablations(text: str | None) -> list[str]:
-    names = parse_names(text, "--ablations") if text else list(ABLATIONS)
+    names = parse_names(text, "--ablations") if text is not None else list(ABLATIONS)
     bad = [n for n in names if n not in ABLATIONS]
     if bad:
         raise UserError(f"--ablations: unknown ablation {bad[0]!r}; known: {', '.join(ABLATIONS)}")
@@ -142,7 +142,7 @@ def compare_specs(registry, *, backbones: str | None, preset: str | None, models
         raise UserError("give either --preset or --models, not both")
     if preset is not None and preset not in ("test", "tiny"):
         raise UserError(f"--preset must be test or tiny, not {preset!r}")
-    names = parse_names(backbones, "--backbones") if backbones else list(models or TABLE4_BACKBONES)
+    names = parse_names(backbones, "--backbones") if backbones is not None else list(models or TABLE4_BACKBONES)
     for name in names:
         registry.backbone(name)  # unknown: one line listing the known ones
     if models:
@@ -169,6 +169,9 @@ def ablate_specs(registry, *, backbone: str | None, ablations: list[str], preset
         raise UserError("give either --preset or --model, not both")
     if preset is not None and preset not in ("test", "tiny"):
         raise UserError(f"--preset must be test or tiny, not {preset!r}")
+    from llavida_core.training.checkpoints import backbone_of
+
+    backbone = backbone_of(model, backbone)  # a model llavida saved names its backbone
     if backbone is None:
         raise UserError("--backbone is required")
     registry.backbone(backbone)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from llavida_core.evaluation.metrics import HORIZONS, PROTOCOLS
-from llavida_core.evaluation.report import PROTOCOL_TITLES, pyplot, save_png
+from llavida_core.evaluation.report import PROTOCOL_TITLES, md_code, pyplot, save_png
 from llavida_core.io import write_json, write_text
 
 # Table 2's columns (the prompt ablations), in its order.
@@ -67,7 +67,7 @@ def _avg(row: dict, protocol: str, metric: str):
 def _intro(result: dict, what: str) -> list[str]:
     s = result["settings"]
     source = f"preset `{s['preset']}`" if s.get("preset") else "models " + ", ".join(
-        f"`{k}={v}`" for k, v in (s.get("models") or {}).items())
+        md_code(f"{k}={v}") for k, v in (s.get("models") or {}).items())  # paths as given: any character
     lat = next((r["latency"] for r in (result.get("backbones") or result.get("ablations") or {}).values()
                 if r.get("latency")), None)
     lat_text = (f"{lat['samples']} `{s['eval_split']}` samples, batch 1, mode `{lat['mode']}`, no prefix KV cache, "

@@ -120,7 +120,7 @@ def test_missing_prediction_exits_2_naming_the_token(dataset, tmp_path, capsys):
     assert code == 2
     assert "val003" in err and err.count("\n") == 1 and "Traceback" not in err
     code, out, err = cli(["evaluate", "--predictions", str(tmp_path / "p.json"), "--gt-dir", str(dataset),
-                          "--allow-missing"], capsys)
+                          "--allow-missing", "--json"], capsys)
     assert code == 0
     result = json.loads(out)
     jsonschema.validate(result, SCHEMA)

@@ -57,9 +57,12 @@ def test_outputs_of_a_full_run(run_dir):
     cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert cfg["profile"] == "test" and cfg["backbone"] == "qwen25vl" and cfg["sft"]["lambda_weight"] == 1.2
     report = json.loads((run_dir / "eval" / "report.json").read_text())
-    assert set(report) == {"stages", "standstill", "baselines", "pairs", "perception", "sft_checkpoint"}
+    assert set(report) == {"stages", "standstill", "baselines", "pairs", "perception", "sft_checkpoint",
+                           "comparisons", "samples", "untrained"}
+    assert report["samples"] == {"evaluated": 8, "of": 40, "split": "val", "subset": "first"}
+    assert report["untrained"] == {"tpo": "not trained: TPO made 0 pairs, so its model is the SFT model copied"}
     assert set(report["stages"]) == {"sft", "tpo"} and "constant-velocity" in report["baselines"]
-    assert set(report["pairs"]) == {"count", "dropped", "mean_gap_m", "rejected_unparsed"}
+    assert set(report["pairs"]) == {"count", "dropped", "mean_gap_m", "rejected_unparsed", "drop_reasons"}
     assert report["perception"] == "gt" and report["sft_checkpoint"].startswith("checkpoint-")
     cv = report["baselines"]["constant-velocity"]
     assert cv["uniad"]["l2"]["avg"] > 0 and cv["coverage"]["complete"]
@@ -81,8 +84,32 @@ def test_outputs_of_a_full_run(run_dir):
         block = report["standstill"][stage]
         assert block["uniad"]["num_samples"] == 8 and 0 <= block["parse_rate"] <= 1
     text = (run_dir / "eval" / "report.md").read_text()
-    assert text.splitlines()[2] == "## Verdict" and "**SFT+TPO**: avg L2" in text and "constant velocity" in text
+    assert text.splitlines()[4] == "## Verdict" and "wiring check" in text.splitlines()[2]
+    assert "**SFT+TPO**: not trained" in text and "**SFT**: avg L2" in text and "constant velocity" in text
+    assert text.count("\n# ") == 0 and "8 of 40 val samples (subset: first)" in text  # one document
+    assert "dropped 4: no_parse 4" in text
     assert (run_dir / "eval" / "l2_horizons.png").stat().st_size > 1000
+
+
+def test_comparisons_pair_the_stages_on_their_per_sample_scores(run_dir):
+    from llavida_core.evaluation import per_sample, stats
+
+    report = json.loads((run_dir / "eval" / "report.json").read_text())
+    comparisons = report["comparisons"]
+    # TPO did not train (0 pairs): it is compared with nothing; SFT is compared with the baselines
+    assert set(comparisons) == {"sft_vs_constant-velocity"}
+    entry = comparisons["sft_vs_constant-velocity"]
+    assert entry["a"] == "constant-velocity" and entry["b"] == "SFT" and entry["samples"] == 8
+    sft = per_sample.read(run_dir / "eval" / "sft_per_sample.npz")
+    cv = per_sample.read(run_dir / "eval" / "baselines" / "constant-velocity_per_sample.npz")
+    again = stats.paired(per_sample.sample_avg_l2(cv, "uniad"), per_sample.sample_avg_l2(sft, "uniad"))
+    block = entry["uniad_l2"]
+    assert block["rel_low"] == pytest.approx(again.rel_low) and block["rel_high"] == pytest.approx(again.rel_high)
+    # the per-sample scores average to the reported verdict numbers
+    assert block["mean_b"] == pytest.approx(report["standstill"]["sft"]["uniad"]["l2"]["avg"])
+    assert block["mean_a"] == pytest.approx(report["baselines"]["constant-velocity"]["uniad"]["l2"]["avg"])
+    assert block["verdict"] in block["sentence"] and block["sentence"] in (run_dir / "eval" / "report.md").read_text()
+    assert not sft["parsed"].any()  # the test model parses nothing: every sample scored as standing still
 
 
 def test_rerun_skips_every_complete_stage(run_dir, capsys):

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import platform
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from llavida_core.bounds import MAX_GROUP, MAX_NEW_TOKENS, MAX_REPEATS, MAX_SAMPLES, MAX_SCENES, check_range
 from llavida_core.commands.bench_cmd import add_bench_command
 from llavida_core.errors import UserError
 
@@ -40,12 +40,26 @@ def environment(loaded=None) -> dict:
 
 
 def _emit(result: dict, as_json: bool, output: Path | None) -> None:
-    from llavida_core.io import write_json
+    from llavida_core.io import dumps, write_json
 
     if output is not None:
         write_json(output, result)
     if as_json or output is None:
-        print(json.dumps(result, indent=2 if not as_json else None))
+        print(dumps(result, indent=2 if not as_json else None))
+
+
+def _check_output(output: Path | None, *inputs) -> None:
+    """``--output`` is a writable file path and none of the inputs, before the (slow) benchmark."""
+    from llavida_core.paths import check_output_file
+
+    if output is not None:
+        check_output_file(output, inputs=inputs)
+
+
+def _check_scenes(scenes: int) -> None:
+    """``--scenes`` of the synthetic prompt set, before the (slow) model load (the mini split's own limit,
+    10, is checked when the set is made: it needs the devkit's split lists, seconds to import)."""
+    check_range(scenes, "--scenes", 1, MAX_SCENES)
 
 
 def _model(ctx, backbone, preset, model, device, dtype, seed):
@@ -75,13 +89,15 @@ def latency_command(ctx: typer.Context, backbone: BackboneOpt = None, preset: Pr
     """Table 5: prefill / roll-out / total ms for full -> direct -> front only -> KV cache (-> compact)."""
     from llavida_core.inference.bench import latency, synthetic_dataset
 
-    if samples < 1 or repeats < 1:
-        raise UserError("--samples and --repeats must be >= 1")
+    check_range(samples, "--samples", 1, MAX_SAMPLES)  # more than the dataset has: all of it
+    check_range(repeats, "--repeats", 1, MAX_REPEATS)
+    _check_scenes(scenes)
     size = _size(image_size)
+    _check_output(output, model)
     loaded = _model(ctx, backbone, preset, model, device, dtype, seed)
     with synthetic_dataset(scenes=scenes, seed=seed) as ds:
         result = latency(loaded, ds, samples=samples, repeats=repeats, image_size=size)
-    result.update(backbone=backbone, preset=preset, model=model, environment=environment(loaded))
+    result.update(backbone=loaded.spec.name, preset=preset, model=model, environment=environment(loaded))
     _emit(result, as_json, output)
 
 
@@ -96,13 +112,16 @@ def sampling_command(ctx: typer.Context, backbone: BackboneOpt = None, preset: P
     """TPO sampling: generate(num_return_sequences=K) vs one prefill expanded K ways (six-view full prompt)."""
     from llavida_core.inference.bench import sampling, synthetic_dataset
 
-    if k < 1 or new_tokens < 1 or repeats < 1:
-        raise UserError("--k, --new-tokens and --repeats must be >= 1")
+    check_range(k, "--k", 1, MAX_GROUP)
+    check_range(new_tokens, "--new-tokens", 1, MAX_NEW_TOKENS)
+    check_range(repeats, "--repeats", 1, MAX_REPEATS)
+    _check_scenes(scenes)
     size = _size(image_size)
+    _check_output(output, model)
     loaded = _model(ctx, backbone, preset, model, device, dtype, seed)
     with synthetic_dataset(scenes=scenes, seed=seed) as ds:
         result = sampling(loaded, ds, k=k, new_tokens=new_tokens, repeats=repeats, image_size=size, seed=seed)
-    result.update(backbone=backbone, preset=preset, model=model, environment=environment(loaded))
+    result.update(backbone=loaded.spec.name, preset=preset, model=model, environment=environment(loaded))
     _emit(result, as_json, output)
 
 
@@ -112,7 +131,11 @@ def answer_tokens_command(
         scenes: ScenesOpt = 2, seed: int = 0, as_json: JsonOpt = False, output: OutputOpt = None):
     """Tokens of the full, direct and compact answer forms with LLaMA-3's and Qwen's vocabularies."""
     from llavida_core.inference.bench import answer_tokens, dataset_records, synthetic_dataset
+    from llavida_core.paths import dataset_inputs
 
+    _check_output(output, *dataset_inputs(dataset))
+    if dataset is None:
+        _check_scenes(scenes)
     if dataset is not None:
         from llavida_core.data.dataset import load_dataset
 

@@ -13,21 +13,40 @@ from llavida_core.commands.bench_cmd import add_bench_command
 from llavida_core.errors import UserError
 
 
-def _parse_compare(items: list[str]) -> dict[str, dict]:
+def _parse_compare(items: list[str], own: str) -> dict[str, dict]:
+    """``--compare NAME=OUT.json`` items; each row name once (a repeated one would silently replace a row)."""
     from llavida_core.io import read_json
 
+    if not own.strip():
+        raise UserError("--name must not be empty")
     out = {}
     for item in items:
         name, sep, path = item.partition("=")
-        if not sep or not name or not path:
+        if not sep or not name.strip() or not path:
             raise UserError(f"--compare expects NAME=OUT.json, got {item!r}")
+        if name in out or name == own:
+            raise UserError(f"--compare {name!r}: row name given twice (--name is {own!r})")
         out[name] = read_json(path, "--compare file")
     return out
 
 
+REPORT_FILES = ("report.md", "horizons.png", "worst_bev.png", "worst_front.png")
+
+
+def _check_outputs(output: Path | None, report: Path | None, inputs: list) -> None:
+    """``--output`` and ``--report`` can be written and are none of the inputs, before the evaluation."""
+    from llavida_core.paths import check_output_dir, check_output_file
+
+    if output is not None:
+        check_output_file(output, inputs=inputs)
+    if report is not None:
+        check_output_dir(report, "--report", inputs=inputs, files=REPORT_FILES)
+
+
 def evaluate_command(
     predictions: Annotated[
-        Path, typer.Option("--predictions", help="JSON {token: [[x, y]]*6}, JSONL, or a pickle.")
+        Path, typer.Option("--predictions", help="JSON {token: six (x, y) waypoints}, JSONL, or a "
+                                                  "pickle.")
     ],
     gt_dir: Annotated[
         Path, typer.Option("--gt-dir", help="The dataset directory (llavida) or the pickles' folder.")
@@ -57,19 +76,27 @@ def evaluate_command(
     name: Annotated[
         str, typer.Option("--name", help="Row name of these predictions in the report.")
     ] = "model",
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print OUT.json on stdout instead of the summary.")
+    ] = False,
 ):
-    """Score predictions under the ST-P3 and UniAD protocols (docs/metrics.md)."""
+    """Score predictions under the ST-P3 and UniAD protocols (docs/metrics.md); ends with a summary (avg L2,
+    parse rate, constant velocity on the same samples) unless --json."""
     from llavida_core.evaluation import load_gt, load_predictions, run_evaluation, write_report
     from llavida_core.evaluation.metrics import PROTOCOLS
-    from llavida_core.io import write_json
+    from llavida_core.io import dumps, write_json
+    from llavida_core.paths import dataset_inputs
 
     protocols = tuple(protocol or ()) or PROTOCOLS
     for p in protocols:
         if p not in PROTOCOLS:
             raise UserError(f"unknown protocol {p!r}; known: {', '.join(PROTOCOLS)}")
-    others = _parse_compare(compare or [])
-    preds = load_predictions(predictions)
+    others = _parse_compare(compare or [], name)
+    gt_inputs = dataset_inputs(gt_dir) if gt_format == "llavida" and gt_dir.is_dir() else [gt_dir]
+    _check_outputs(output, report, [predictions, *gt_inputs, *dataset_inputs(dataset),
+                                    *(item.partition("=")[2] for item in compare or [])])
     gt = load_gt(gt_dir, gt_format, split, protocols)
+    preds = load_predictions(predictions, gt.tokens)  # entries of other tokens are counted, not kept
     evaluation = run_evaluation(preds, gt, protocols, allow_missing)
     out = evaluation.out
     cov = out["coverage"]
@@ -82,10 +109,30 @@ def evaluate_command(
             print(f"  unparsed {token}: {reason}", file=sys.stderr)
     if output is not None:
         write_json(output, out)
-    else:
-        typer.echo(json.dumps(out, indent=2))
     if report is not None:
         write_report(out, report, evaluation, gt, dataset, split, others, name)
+    if as_json:
+        typer.echo(dumps(out, indent=2))
+        return
+    from llavida_core.summary import evaluate_summary
+
+    baselines = _baselines_to_beat(gt_dir if gt_format == "llavida" else None, split, gt, evaluation, protocols)
+    for line in evaluate_summary(out, name, baselines, total=len(gt), others=others, output=output, report=report):
+        typer.echo(line)
+
+
+def _baselines_to_beat(dataset: Path | None, split: str, gt, evaluation, protocols) -> dict[str, dict]:
+    """Constant velocity scored on the samples the predictions were scored on (a llavida dataset's records)."""
+    from llavida_core.evaluation import run_evaluation
+    from llavida_core.evaluation.baselines import run_baseline
+
+    if dataset is None or not (dataset / "records" / split).is_dir():
+        return {}
+    preds = run_baseline("constant-velocity", dataset, split)
+    scored = {gt.tokens[i]: preds[gt.tokens[i]] for i in evaluation.gt_index if gt.tokens[i] in preds}
+    if not scored:
+        return {}
+    return {"constant-velocity": run_evaluation(scored, gt, protocols, allow_missing=True).out}
 
 
 def baseline_command(
@@ -93,14 +140,18 @@ def baseline_command(
     dataset: Annotated[
         Path, typer.Option("--dataset", help="Dataset directory (reads DS/records/<split>/).")
     ],
-    output: Annotated[Path, typer.Option("--output", help="Predictions JSON {token: [[x, y]]*6}.")],
+    output: Annotated[Path, typer.Option("--output", help="Predictions JSON {token: six (x, y) waypoints}.")],
     split: Annotated[str, typer.Option("--split")] = "val",
     seed: Annotated[int, typer.Option("--seed", help="ego-mlp initialisation and batch order.")] = 0,
 ):
     """Write baseline predictions that `llavida evaluate` reads."""
+    from llavida_core.bounds import MAX_SEED, check_range
     from llavida_core.evaluation.baselines import run_baseline
     from llavida_core.io import write_json
+    from llavida_core.paths import check_output_file, dataset_inputs
 
+    check_range(seed, "--seed", 0, MAX_SEED)
+    check_output_file(output, inputs=dataset_inputs(dataset))
     preds = run_baseline(kind, dataset, split, seed=seed)
     write_json(output, preds, indent=None)
     print(f"{kind}: {len(preds)} predictions -> {output}", file=sys.stderr)
@@ -115,8 +166,11 @@ def bench_evaluator_command(
     ] = False,
 ):
     """Time the vectorised evaluator (both protocols) and check it against the per-sample loop."""
-    from llavida_core.evaluation.bench import bench_evaluator
+    from llavida_core.bounds import MAX_SEED, check_range
+    from llavida_core.evaluation.bench import MAX_BENCH_SAMPLES, bench_evaluator
 
+    check_range(samples, "--samples", 1, MAX_BENCH_SAMPLES)
+    check_range(seed, "--seed", 0, MAX_SEED)
     result = bench_evaluator(samples, seed=seed, loop=not skip_loop)
     if as_json:
         typer.echo(json.dumps(result))

@@ -6,6 +6,11 @@ from pathlib import Path
 
 import typer
 
+from llavida_core.commands.config_cmd import PROFILE_HELP
+
+# Help texts wrap at spaces only: a long comma-joined list was cut with "…" at 80 columns.
+STAGES_HELP = "Comma-separated, e.g. sft,eval: any of build, sft, pairs, tpo, grpo, eval."
+
 
 def register(app: typer.Typer) -> None:
     @app.command("compare")
@@ -13,13 +18,14 @@ def register(app: typer.Typer) -> None:
         ctx: typer.Context,
         output: Path = typer.Option(..., "--output", help="Experiment directory: runs/<backbone>/, data/, "  # noqa: B008
                                     "comparison.json/.md/.png."),
-        backbones: str = typer.Option(None, "--backbones", help="Comma-separated backbone names "
-                                      "(default: llava_next,qwen25vl,internvl, or the names of --models)."),
+        backbones: str = typer.Option(None, "--backbones", help="Comma-separated backbone names, e.g. "
+                                      "qwen25vl,internvl (default: Table 4's llava_next, qwen25vl and internvl, "
+                                      "or the names of --models)."),
         preset: str = typer.Option(None, "--preset", help="Preset models built in code: test | tiny "
                                    "(tiny selects the demo recipe profile)."),
         models: list[str] = typer.Option(None, "--models", help="Real checkpoints, NAME=PATH (comma-separated "  # noqa: B008
                                          "or repeated); the paper's recipe values."),
-        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,grpo,eval."),
+        stages: str = typer.Option(None, "--stages", help=STAGES_HELP),
         objectives: str = typer.Option(None, "--objectives", help="Comma-separated RL objectives, tpo and/or "
                                        "grpo: one row per backbone and objective, all from the same SFT model."),
         config: Path = typer.Option(None, "--config", help="A run config YAML merged over the profile, "  # noqa: B008
@@ -28,7 +34,7 @@ def register(app: typer.Typer) -> None:
                                      "synthetic data is generated (once, shared)."),
         version: str = typer.Option(None, "--version", help="nuScenes version, e.g. v1.0-mini."),
         seed: int = typer.Option(None, "--seed", help="Seed of data synthesis, model init, sampling."),
-        profile: str = typer.Option(None, "--profile", help="Recipe profile: paper | demo | test."),
+        profile: str = typer.Option(None, "--profile", help=PROFILE_HELP),
         latency_samples: int = typer.Option(8, "--latency-samples", min=0,
                                             help="Val samples timed one at a time for latency_ms (0: skip)."),
     ):
@@ -55,16 +61,17 @@ def register(app: typer.Typer) -> None:
         backbone: str = typer.Option(None, "--backbone", help="Backbone plugin name."),
         preset: str = typer.Option(None, "--preset", help="Preset model built in code: test | tiny."),
         model: str = typer.Option(None, "--model", help="A real checkpoint (directory or hub id)."),
-        ablations: str = typer.Option(None, "--ablations", help="Comma-separated subset of full,no_ego,"
-                                      "no_objects,no_motion,no_reasoning,no_meta_action (default: all)."),
-        stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,grpo,eval."),
+        ablations: str = typer.Option(None, "--ablations", help="Comma-separated, e.g. full,no_ego: any of "
+                                      "full, no_ego, no_objects, no_motion, no_reasoning, no_meta_action "
+                                      "(default: all)."),
+        stages: str = typer.Option(None, "--stages", help=STAGES_HELP),
         config: Path = typer.Option(None, "--config", help="A run config YAML merged over the profile, "  # noqa: B008
                                     "for every run."),
         dataroot: str = typer.Option(None, "--dataroot", help="nuScenes root; without it the built-in "
                                      "synthetic data is generated (once, shared)."),
         version: str = typer.Option(None, "--version", help="nuScenes version, e.g. v1.0-mini."),
         seed: int = typer.Option(None, "--seed", help="Seed of data synthesis, model init, sampling."),
-        profile: str = typer.Option(None, "--profile", help="Recipe profile: paper | demo | test."),
+        profile: str = typer.Option(None, "--profile", help=PROFILE_HELP),
         latency_samples: int = typer.Option(8, "--latency-samples", min=0,
                                             help="Val samples timed one at a time for latency_ms (0: skip)."),
     ):

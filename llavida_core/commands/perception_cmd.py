@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import json
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -65,11 +65,14 @@ def register(app: typer.Typer) -> None:
     ):
         """Coverage, score histogram and precision/recall against GT at 2 m of a detection file."""
         from llavida_core.detections import load_submission
+        from llavida_core.io import dumps
         from llavida_core.perception_check import check_report
 
         if split not in SPLITS:
             raise UserError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+        if not math.isfinite(min_score):  # click reads "nan" as a float; the JSON report would hold NaN
+            raise UserError(f"--min-score must be a finite number, got {min_score}")
         submission = load_submission(detections)
         rep = check_report(load_reader(dataroot, version), submission, split, allow_missing=allow_missing,
                            min_score=min_score)
-        typer.echo(json.dumps(rep, indent=2) if as_json else format_report(rep))
+        typer.echo(dumps(rep, indent=2) if as_json else format_report(rep))

@@ -9,9 +9,11 @@ from typing import Annotated
 
 import typer
 
+from llavida_core.bounds import MAX_SAMPLES, MAX_SEED, check_range
 from llavida_core.errors import UserError
 
 DTYPES = ("float32", "float64", "bfloat16", "float16")
+SUBSETS = ("first", "spread")  # --subset, as the config's eval.subset
 
 
 def resolve_device(device: str):
@@ -31,18 +33,25 @@ def load_backbone(registry, backbone: str | None, preset: str | None, model: str
     """``(loaded, model_dir or None)`` from ``--preset`` (built in code) or ``--model`` (a directory or hub id)."""
     import torch
 
-    if not backbone:
-        raise UserError("--backbone is required (see `llavida plugins list`)")
+    from llavida_core.console import quiet_libraries
+    from llavida_core.training.checkpoints import backbone_of
+
     if (preset is None) == (model is None):
         raise UserError("give exactly one of --preset or --model")
+    backbone = backbone_of(model, backbone)  # a model llavida saved names its backbone
+    if not backbone:
+        why = "with --preset" if preset is not None else "(the model has no llavida_training.json naming it)"
+        raise UserError(f"--backbone is required {why}; see `llavida plugins list`")
     if dtype not in DTYPES:
         raise UserError(f"--dtype must be one of {', '.join(DTYPES)}, not {dtype!r}")
+    check_range(seed, "--seed", 0, MAX_SEED)
     spec = registry.backbone(backbone)
     dev = resolve_device(device)
-    if preset is not None:
-        loaded, model_dir = spec.preset(preset, seed=seed), None
-    else:
-        loaded, model_dir = spec.load(model, {"dtype": dtype}), (Path(model) if Path(model).is_dir() else None)
+    with quiet_libraries():  # no "Loading weights" bar
+        if preset is not None:
+            loaded, model_dir = spec.preset(preset, seed=seed), None
+        else:
+            loaded, model_dir = spec.load(model, {"dtype": dtype}), (Path(model) if Path(model).is_dir() else None)
     loaded.model.to(device=dev, dtype=getattr(torch, dtype))
     loaded.model.eval()
     return loaded, model_dir
@@ -50,15 +59,23 @@ def load_backbone(registry, backbone: str | None, preset: str | None, model: str
 
 def predict_command(
     ctx: typer.Context,
-    backbone: Annotated[str | None, typer.Option("--backbone", help="Backbone plugin name.")] = None,
+    backbone: Annotated[str | None, typer.Option("--backbone", help="Backbone plugin name (default: the one "
+                                                 "the --model's llavida_training.json names).")] = None,
     preset: Annotated[str | None, typer.Option("--preset", help="An untrained preset built in code: test | tiny.")] = None,
     model: Annotated[str | None, typer.Option("--model", help="A trained model directory (or hub id).")] = None,
     dataset: Annotated[Path | None, typer.Option("--dataset", help="A NuScenes-TP dataset directory.")] = None,
     split: Annotated[str, typer.Option("--split", help="train | val.")] = "val",
     tokens: Annotated[list[str] | None, typer.Option("--tokens", help="Only these sample tokens (comma-separated, "
                                               "repeatable, or @FILE with one per line).")] = None,
-    mode: Annotated[str, typer.Option("--mode", help="full (reasoning first) | direct (the assistant turn starts "
-                                      "with '### Correct action:') | compact (starts with '### traj-cm:').")] = "full",
+    mode: Annotated[str | None, typer.Option("--mode", help="What the answer is prefilled with: full (nothing; "
+                                             "the model may reason first) | direct ('### Correct action:', "
+                                             "canonical answers) | compact ('### traj-cm:', compact and cm_fixed "
+                                             "answers). Default: the --model's own, from its answer format "
+                                             "(llavida_training.json); else full.")] = None,
+    limit: Annotated[int | None, typer.Option("--limit", help="Only N samples of the split (after --tokens): "
+                                              "see --subset.")] = None,
+    subset: Annotated[str, typer.Option("--subset", help="Which --limit N: first (record order) | spread (evenly "
+                                        "over the split, as the eval stage's eval.subset).")] = "first",
     kv_cache: Annotated[bool, typer.Option("--kv-cache/--no-kv-cache", help="Reuse the KV cache of the constant "
                                            "prompt prefix (text before the first image).")] = True,
     batch_size: Annotated[int, typer.Option("--batch-size", help="Samples per forward; >1 divides batch times "
@@ -80,22 +97,36 @@ def predict_command(
         PredictOptions,
         check_model_options,
         parse_tokens,
+        parse_warning,
         predict,
+        resolve_mode,
         select_samples,
+        trained_with,
     )
     from llavida_core.io import write_jsonl
+    from llavida_core.paths import check_output_file, dataset_inputs
+    from llavida_core.training.data import pick
 
     if dataset is None:
         raise UserError("--dataset is required")
     if output is None:
         raise UserError("--output is required")
+    token_files = [t[1:] for t in tokens or () if t.startswith("@")]
+    check_output_file(output, inputs=[*dataset_inputs(dataset), model if model and Path(model).is_dir() else None,
+                                      *token_files])
+    trained = trained_with(model) if preset is None else None
+    mode = resolve_mode(mode, trained)  # before the data and the model are loaded
     options = PredictOptions(mode=mode, kv_cache=kv_cache, batch_size=batch_size, max_new_tokens=max_new_tokens,
                              timings=timings)
     options.check()
+    if limit is not None:
+        check_range(limit, "--limit", 1, MAX_SAMPLES)
+    if subset not in SUBSETS:
+        raise UserError(f"--subset must be one of {', '.join(SUBSETS)}, not {subset!r}")
     if not (dataset / "metadata.json").is_file():
         raise UserError(f"dataset not found: {dataset / 'metadata.json'}")
     ds = load_dataset(dataset)
-    samples = select_samples(ds, split, parse_tokens(tokens))
+    samples = pick(select_samples(ds, split, parse_tokens(tokens)), limit, subset)
     if model is not None and Path(model).is_dir():
         check_model_options(model, ds)  # before the (slow) model load
     loaded, _ = load_backbone(get_registry(ctx), backbone, preset, model, seed=seed, dtype=dtype, device=device)
@@ -104,6 +135,9 @@ def predict_command(
     parsed = sum(r["trajectory"] is not None for r in rows)
     print(json.dumps({"output": str(output), "samples": len(rows), "parsed": parsed, "mode": mode,
                       "kv_cache": kv_cache}), file=sys.stderr)
+    warning = parse_warning(rows, mode, options.new_tokens, trained, preset)
+    if warning:
+        print(warning, file=sys.stderr)
 
 
 def register(app: typer.Typer) -> None:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 
+from llavida_core.commands.config_cmd import PROFILE_HELP
 from llavida_core.errors import UserError
 
 
@@ -31,9 +32,10 @@ def register(app: typer.Typer) -> None:
                                     help="Run directory (default runs/<backbone>-<source>)."),
         stages: str = typer.Option(None, "--stages", help="Comma-separated subset of build,sft,pairs,tpo,grpo,eval "
                                   "(default build,sft,pairs,tpo,eval; online RL: build,sft,grpo,eval)."),
-        seed: int = typer.Option(None, "--seed", help="Seed of data synthesis, model init, sampling."),
-        profile: str = typer.Option(None, "--profile", help="Recipe profile: paper | demo | test "
-                                    "(default: by --preset)."),
+        seed: int = typer.Option(None, "--seed", help="Seed of model init, sampling and training order."),
+        seeds: str = typer.Option(None, "--seeds", help="Several seeds, e.g. 0,1,2: one run directory per "
+                                  "seed (OUT/seed-K), then OUT/seeds_report.md with seed-aware intervals."),
+        profile: str = typer.Option(None, "--profile", help=PROFILE_HELP),
         eval_perception: str = typer.Option(None, "--eval-perception", help="Perception of the evaluated "
                                             "prompts, e.g. bevformer (training stays on gt)."),
         detections: Path = typer.Option(None, "--detections",  # noqa: B008
@@ -46,11 +48,15 @@ def register(app: typer.Typer) -> None:
         """Run the LLaViDA recipe: dataset, SFT, TPO pairs, TPO (or GRPO), evaluation with baselines."""
         from llavida_core.cli import get_registry
         from llavida_core.config import deep_merge, parse_sets, resolve
-        from llavida_core.training.pipeline import parse_stages
+        from llavida_core.training.pipeline import is_main, parse_stages
+        from llavida_core.training.seeds import parse_seeds, run_seeds
         from llavida_core.training.stages import check_run, run_recipe
 
         if preset is not None and model is not None:
             raise UserError("give either --preset or --model, not both")
+        seed_list = parse_seeds(seeds)
+        if seed_list is not None and seed is not None:
+            raise UserError("give either --seed or --seeds, not both")
         names = parse_stages(stages)
         if preset is not None and preset not in ("test", "tiny"):
             raise UserError(f"--preset must be test or tiny, not {preset!r}")
@@ -78,5 +84,26 @@ def register(app: typer.Typer) -> None:
         cfg = resolve(file=config, overrides=overrides, profile=profile)
         registry = get_registry(ctx)
         check_run(cfg, registry)
+        if seed_list is not None:
+            out = output or _default_output(cfg.backbone, cfg.preset, cfg.model, None).with_name(
+                _default_output(cfg.backbone, cfg.preset, cfg.model, None).name + "-seeds")
+            run_seeds(out, cfg, registry, names, seed_list)
+            return
         run_dir = output or _default_output(cfg.backbone, cfg.preset, cfg.model, cfg.seed)
         run_recipe(run_dir, cfg, registry, names)
+        if is_main():  # one summary under torchrun
+            print_summary(run_dir)
+
+
+def print_summary(run_dir: Path) -> None:
+    """What the run ends with on stdout: the numbers of ``RUN/eval/report.json`` (when eval has run)."""
+    from llavida_core.io import read_json
+    from llavida_core.summary import run_summary
+    from llavida_core.training.eval_stage import TITLES
+
+    report = Path(run_dir) / "eval" / "report.json"
+    if not report.is_file():
+        typer.echo(f"no evaluation yet in {run_dir} (the eval stage writes {report})")
+        return
+    for line in run_summary(read_json(report, "train report"), report.with_suffix(".md"), TITLES):
+        typer.echo(line)

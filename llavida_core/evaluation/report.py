@@ -7,7 +7,10 @@ by mean L2 in BEV: GT red, prediction green, occupancy of all six steps grey) an
 
 from __future__ import annotations
 
+import html
+import re
 import sys
+import unicodedata
 from pathlib import Path
 
 import numpy as np
@@ -32,60 +35,102 @@ def _fmt(v) -> str:
     return "—" if v is None else f"{v:.2f}"
 
 
-def _row(name: str, out: dict, protocols) -> str:
-    cells = [name]
-    for p in protocols:
-        block = out.get(p)
-        for metric in ("l2", "collision"):
-            for h in (*HORIZONS, "avg"):
-                cells.append(_fmt(block[metric][h]) if block else "—")
+_MD_PUNCT = re.compile(r"([\\`*_\[\]|~#!$])")
+
+
+def _one_line(text) -> str:
+    """``text`` with every control, format and separator character (newlines included) as a plain space."""
+    return "".join(" " if c != " " and unicodedata.category(c)[0] in "CZ" else c for c in str(text))
+
+
+def md_text(text) -> str:
+    """``text`` as literal inline markdown (a table cell, a name): no cell or line break, no markup, no HTML."""
+    return html.escape(_MD_PUNCT.sub(r"\\\1", _one_line(text).strip()), quote=False)  # "** a **" is no bold
+
+
+def md_code(text) -> str:
+    """``text`` as one inline code span, whatever backticks it holds (a fence longer than any run in it)."""
+    text = _one_line(text)
+    fence = "`" * (1 + max((len(r) for r in re.findall("`+", text)), default=0))
+    return f"{fence} {text} {fence}" if "`" in text else f"{fence}{text}{fence}"
+
+
+def plot_label(text) -> str:
+    """``text`` for a matplotlib label: ``$`` would start mathtext (and a bad formula fails the plot)."""
+    return _one_line(text).replace("$", r"\$")
+
+
+def _row(name: str, out: dict, protocol: str) -> str:
+    block = out.get(protocol)
+    cells = [name] + [(_fmt(block[metric][h]) if block else "—")
+                      for metric in ("l2", "collision") for h in (*HORIZONS, "avg")]
     return "| " + " | ".join(cells) + " |"
 
 
-def markdown(out: dict, compare: dict[str, dict] | None = None, title: str = "Planning evaluation",
-             name: str = "model", evaluation=None) -> str:
-    """The report text. ``compare``: other OUT dicts (e.g. baselines) shown as extra rows of Table 1."""
-    protocols = [p for p in PROTOCOLS if p in out or any(p in o for o in (compare or {}).values())]
-    lines = [f"# {title}", ""]
-    head = ["Method"] + [f"{PROTOCOL_TITLES[p]} {m} {h}" for p in protocols
-                         for m in ("L2 (m)", "Col. (%)") for h in (*HORIZONS, "Avg")]
-    lines += ["Table 1 layout: per-horizon and averaged L2 (m) and collision rate (%), both protocols.", "",
-              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines.append(_row(f"**{name}**", out, protocols))
-    for other, o in (compare or {}).items():
-        lines.append(_row(other, o, protocols))
-    lines.append("")
+def _protocol_tables(out: dict, compare: dict, name: str, protocols, sub: str) -> list[str]:
+    """One Table 1 style table per protocol: the model's row first, then the compared rows."""
+    lines = []
+    head = ["Method"] + [f"{m} {h}" for m in ("L2 (m)", "Col. (%)") for h in (*HORIZONS, "Avg")]
     for p in protocols:
-        block = out.get(p)
-        if not block:
-            continue
-        lines += [f"## {PROTOCOL_TITLES[p]} protocol, per step", "",
-                  (f"Samples: {block['num_samples']}; samples whose GT box collides at some step (their colliding "
-                   f"steps are not counted): {block['gt_collision_samples']}; occupancy: `{block['occupancy']}`."),
-                  "", "| step | t (s) | L2 (m) | box collision (%) | point collision (%) |", "|---|---|---|---|---|"]
-        ps = block["per_step"]
-        for t in range(N_STEPS):
-            lines.append(f"| {t} | {0.5 * (t + 1):.1f} | {ps['l2'][t]:.4f} | {100 * ps['box_collision'][t]:.3f} "
-                         f"| {100 * ps['point_collision'][t]:.3f} |")
+        lines += [f"{sub} {PROTOCOL_TITLES[p]} protocol", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head),
+                  _row(f"**{md_text(name)}**", out, p)]
+        lines += [_row(md_text(other), o, p) for other, o in (compare or {}).items()]
         lines.append("")
-    meta = out.get("meta_action")
-    if meta:
-        lines += ["## Meta-action accuracy (%)", "", f"Samples: {meta['num_samples']}.", "",
-                  "| type | per-interval 1s | 2s | 3s | cumulative 1s | 2s | 3s |", "|---|---|---|---|---|---|---|"]
-        for axis in ("lateral", "longitudinal"):
-            a = meta[axis]
-            cells = [f"{a['per_interval'][h]:.1f}" for h in HORIZONS] + [f"{a['cumulative'][h]:.1f}" for h in HORIZONS]
-            lines.append(f"| {axis} | " + " | ".join(cells) + " |")
-        lines.append("")
+    return lines
+
+
+def _per_step_table(out: dict, name: str, protocols, sub: str) -> list[str]:
+    """One per-step table: L2 is the same under both protocols, the collision tests are not."""
+    blocks = {p: out[p] for p in protocols if out.get(p)}
+    if not blocks:
+        return []
+    first = next(iter(blocks.values()))
+    cols = [f"{PROTOCOL_TITLES[p]} box col. (%) | {PROTOCOL_TITLES[p]} point col. (%)" for p in blocks]
+    notes = "; ".join(f"{PROTOCOL_TITLES[p]}: {b['num_samples']} samples, {b['gt_collision_samples']} whose GT box "
+                      f"collides at some step (those steps not counted), occupancy `{b['occupancy']}`"
+                      for p, b in blocks.items())
+    lines = [f"{sub} {md_text(name)}: per step", "", notes + ".", "",
+             "| step | t (s) | L2 (m) | " + " | ".join(cols) + " |", "|---|---|---|" + "---|---|" * len(blocks)]
+    for t in range(N_STEPS):
+        cells = [f"{100 * b['per_step']['box_collision'][t]:.3f} | {100 * b['per_step']['point_collision'][t]:.3f}"
+                 for b in blocks.values()]
+        lines.append(f"| {t} | {0.5 * (t + 1):.1f} | {first['per_step']['l2'][t]:.4f} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def _meta_table(meta: dict, name: str, sub: str) -> list[str]:
+    lines = [f"{sub} {md_text(name)}: meta-action accuracy (%)", "", f"Samples: {meta['num_samples']}.", "",
+             "| type | per-interval 1s | 2s | 3s | cumulative 1s | 2s | 3s |", "|---|---|---|---|---|---|---|"]
+    for axis in ("lateral", "longitudinal"):
+        a = meta[axis]
+        cells = [f"{a['per_interval'][h]:.1f}" for h in HORIZONS] + [f"{a['cumulative'][h]:.1f}" for h in HORIZONS]
+        lines.append(f"| {axis} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def markdown(out: dict, compare: dict[str, dict] | None = None, title: str = "Planning evaluation",
+             name: str = "model", evaluation=None, level: int = 1, tables: bool = True) -> str:
+    """The report text. ``compare``: other OUT dicts (e.g. baselines) shown as extra rows of each protocol's
+    table. ``level``: the title's heading level (2 when the report is a section of a larger document);
+    ``tables``: False leaves out the protocol tables (the larger document has them)."""
+    protocols = [p for p in PROTOCOLS if p in out or any(p in o for o in (compare or {}).values())]
+    h, sub = "#" * level, "#" * (level + 1)
+    lines = [f"{h} {title}", ""]
+    if tables:
+        lines += ["Per-horizon and averaged L2 (m) and collision rate (%) (the paper's Table 1).", ""]
+        lines += _protocol_tables(out, compare, name, protocols, sub)
+    lines += _per_step_table(out, name, protocols, sub)
+    if out.get("meta_action"):
+        lines += _meta_table(out["meta_action"], name, sub)
     cov = out["coverage"]
-    lines += ["## Coverage", "",
+    lines += [f"{sub} {md_text(name)}: coverage", "",
               (f"Complete: {'yes' if cov['complete'] else '**no** — scores cover only the usable predictions'}; "
                f"missing: {cov['missing']}; unparsed: {cov['unparsed']}; prediction tokens not in the GT "
                f"(ignored): {cov['extra_tokens']}."), ""]
     if evaluation is not None and evaluation.unparsed_reasons:
         lines += ["| unparsed token | reason |", "|---|---|"]
         for token, reason in list(evaluation.unparsed_reasons.items())[:50]:
-            lines.append(f"| `{token}` | {reason} |")
+            lines.append(f"| {md_text(token)} | {md_text(reason)} |")
         lines.append("")
     return "\n".join(lines)
 
@@ -106,29 +151,29 @@ def save_png(fig, path: Path) -> None:
 
 
 def plot_horizons(out: dict, path: Path, compare: dict[str, dict] | None = None, name: str = "model") -> None:
+    """L2 (top) and collision (bottom) per horizon, one column per protocol, one bar per method."""
     plt = pyplot()
-    protocols = [p for p in PROTOCOLS if p in out]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    x = np.arange(len(HORIZONS))
     runs = {name: out, **(compare or {})}
-    width = 0.8 / max(1, len(runs) * len(protocols))
-    k = 0
-    for run, o in runs.items():
-        for p in protocols:
-            if p not in o:
-                continue
-            for ax, metric in zip(axes, ("l2", "collision")):
-                vals = [o[p][metric][h] for h in HORIZONS]
-                ax.bar(x + (k - (len(runs) * len(protocols) - 1) / 2) * width, vals, width,
-                       label=f"{run} · {PROTOCOL_TITLES[p]}")
-            k += 1
-    for ax, ylabel in zip(axes, ("L2 (m)", "collision (%)")):
-        ax.set_xticks(x, HORIZONS)
-        ax.set_xlabel("horizon")
-        ax.set_ylabel(ylabel)
-        ax.set_ylim(bottom=0)
-        ax.grid(axis="y", alpha=0.3)
-    axes[0].legend(fontsize=8)
+    protocols = [p for p in PROTOCOLS if p in out or any(p in o for o in runs.values())]
+    fig, axes = plt.subplots(2, len(protocols), figsize=(5.2 * len(protocols), 6.4), squeeze=False)
+    x = np.arange(len(HORIZONS))
+    width = 0.8 / max(1, len(runs))
+    for col, p in enumerate(protocols):
+        for row, (metric, ylabel) in enumerate((("l2", "L2 (m)"), ("collision", "collision (%)"))):
+            ax = axes[row][col]
+            for k, (run, o) in enumerate(runs.items()):
+                if o.get(p):
+                    ax.bar(x + (k - (len(runs) - 1) / 2) * width, [o[p][metric][h] for h in HORIZONS], width,
+                           label=plot_label(run))
+            ax.set_xticks(x, HORIZONS)
+            ax.set_ylabel(ylabel)
+            ax.set_ylim(bottom=0)
+            ax.grid(axis="y", alpha=0.3)
+            if row == 0:
+                ax.set_title(f"{PROTOCOL_TITLES[p]} protocol")
+            else:
+                ax.set_xlabel("horizon")
+    axes[0][0].legend(fontsize=8)
     fig.suptitle("L2 and collision per horizon")
     fig.tight_layout()
     save_png(fig, path)
@@ -151,7 +196,7 @@ def worst_samples(evaluation, k: int = 4) -> list[int]:
     return [int(j) for j in np.argsort(-score, kind="stable")[:k]]
 
 
-def plot_worst_bev(evaluation, gt: GroundTruth, path: Path, k: int = 4) -> list[int]:
+def plot_worst_bev(evaluation, gt: GroundTruth, path: Path, k: int = 4, name: str = "prediction") -> list[int]:
     plt = pyplot()
     picks = worst_samples(evaluation, k)
     fig, axes = plt.subplots(1, len(picks), figsize=(3.6 * len(picks), 4.2), squeeze=False)
@@ -164,8 +209,8 @@ def plot_worst_bev(evaluation, gt: GroundTruth, path: Path, k: int = 4) -> list[
                       extent=(edge, edge + GRID * RESOLUTION, edge, edge + GRID * RESOLUTION))
         g, p = np.asarray(gt.traj[i], float), evaluation.pred[j]
         valid = np.asarray(gt.traj_mask[i]).all(axis=-1) > 0
-        ax.plot(np.r_[0, g[valid, 0]], np.r_[0, g[valid, 1]], "o-", color="red", ms=3, label="GT")
-        ax.plot(np.r_[0, p[:, 0]], np.r_[0, p[:, 1]], "o-", color="green", ms=3, label="prediction")
+        ax.plot(np.r_[0, p[:, 0]], np.r_[0, p[:, 1]], "o-", color="green", ms=3, label=plot_label(name), zorder=2)
+        ax.plot(np.r_[0, g[valid, 0]], np.r_[0, g[valid, 1]], "o-", color="red", ms=3, label="GT", zorder=3)
         ax.add_patch(plt.Rectangle((-0.925, -1.542), 1.85, 4.084, fill=False, color="black", lw=0.8))
         pts = np.vstack([g[valid], p, [[0.0, 0.0]]])
         lo, hi = pts.min(axis=0) - 8.0, pts.max(axis=0) + 8.0
@@ -176,10 +221,10 @@ def plot_worst_bev(evaluation, gt: GroundTruth, path: Path, k: int = 4) -> list[
         ax.set_aspect("equal")
         ax.set_xlabel("x (m, right)")
         ax.set_ylabel("y (m, forward)")
-        ax.set_title(f"{gt.tokens[i][:8]}…  L2 {evaluation.per_sample[next(iter(evaluation.per_sample))]['l2'][j].mean():.2f} m",
-                     fontsize=9)
+        l2 = evaluation.per_sample[next(iter(evaluation.per_sample))]["l2"][j].mean()
+        ax.set_title(f"{gt.tokens[i]}\nmean L2 {l2:.2f} m", fontsize=7)
     axes[0][0].legend(fontsize=8, loc="lower right")
-    fig.suptitle("Worst samples by mean L2 (BEV; grey: occupancy of the six future steps)")
+    fig.suptitle(f"{plot_label(name)}: worst samples by mean L2 (BEV; grey: occupancy of the six future steps)")
     fig.tight_layout()
     save_png(fig, path)
     plt.close(fig)
@@ -216,10 +261,11 @@ def _dataset_records(dataset: Path, split: str, tokens: set[str]) -> dict[str, d
     return {r.get("sample_token"): r for r in read_records(dataset, split) if r.get("sample_token") in tokens}
 
 
-def plot_worst_front(evaluation, gt: GroundTruth, picks: list[int], dataset, split: str, path: Path) -> str | None:
+def plot_worst_front(evaluation, gt: GroundTruth, picks: list[int], dataset, split: str, path: Path,
+                     name: str = "prediction") -> str | None:
     """Draw GT and prediction on CAM_FRONT; returns a note when it cannot (no image, no calibration)."""
-    from PIL import Image
-
+    from llavida_core.guard import is_inside
+    from llavida_core.images import load_rgb
     from llavida_core.io import read_json
 
     dataset = Path(dataset)
@@ -236,24 +282,26 @@ def plot_worst_front(evaluation, gt: GroundTruth, picks: list[int], dataset, spl
     for j in picks:
         token = gt.tokens[int(evaluation.gt_index[j])]
         cam = (records.get(token) or {}).get("cameras", {}).get("CAM_FRONT")
-        if not cam or not (dataroot / str(cam.get("path", ""))).is_file():
-            continue
-        drawn.append((j, token, cam, records[token].get("lidar")))
+        if not cam or not is_inside(dataroot, cam.get("path")) or not (dataroot / cam["path"]).is_file():
+            continue  # a path outside the dataroot (a tampered dataset) is never opened
+        try:
+            img = np.asarray(load_rgb(dataroot / cam["path"]))
+        except UserError:
+            continue  # a damaged image is left out of the plot
+        drawn.append((j, token, cam, records[token].get("lidar"), img))
     if not drawn:
         return f"no CAM_FRONT image found for the worst samples under {dataroot}"
     fig, axes = plt.subplots(1, len(drawn), figsize=(5 * len(drawn), 3.4), squeeze=False)
-    for ax, (j, token, cam, lidar) in zip(axes[0], drawn):
+    for ax, (j, token, cam, lidar, img) in zip(axes[0], drawn):
         i = int(evaluation.gt_index[j])
-        with Image.open(dataroot / cam["path"]) as im:
-            img = np.asarray(im.convert("RGB"))
         ax.imshow(img)
         valid = np.asarray(gt.traj_mask[i]).all(axis=-1) > 0
-        for pts, color in ((np.asarray(gt.traj[i], float)[valid], "red"), (evaluation.pred[j], "green")):
-            uv, front = project_bev_to_image(pts, cam, lidar)
-            ax.plot(uv[front, 0], uv[front, 1], "o-", color=color, ms=3)
+        for pts, color, z in ((evaluation.pred[j], "green", 2), (np.asarray(gt.traj[i], float)[valid], "red", 3)):
+            uv, front = project_bev_to_image(pts, cam, lidar)  # GT drawn last: above the prediction
+            ax.plot(uv[front, 0], uv[front, 1], "o-", color=color, ms=3, zorder=z)
         ax.set_xlim(0, img.shape[1])
         ax.set_ylim(img.shape[0], 0)
-        ax.set_title(f"{token[:8]}… (GT red, prediction green)", fontsize=9)
+        ax.set_title(f"{token}\n(GT red, {plot_label(name)} green)", fontsize=7)
         ax.axis("off")
     fig.tight_layout()
     save_png(fig, path)
@@ -263,31 +311,32 @@ def plot_worst_front(evaluation, gt: GroundTruth, picks: list[int], dataset, spl
 
 def write_report(out: dict, report_dir, evaluation=None, gt: GroundTruth | None = None, dataset=None,
                  split: str = "val", compare: dict[str, dict] | None = None, name: str = "model",
-                 worst: int = 4) -> list[Path]:
+                 worst: int = 4, level: int = 1, title: str = "Planning evaluation", tables: bool = True) -> list[Path]:
     """Write ``report.md`` and the plots into ``report_dir``; returns the files written.
 
-    The BEV and camera views need ``evaluation`` (from :func:`run_evaluation`) and ``gt``.
+    The BEV and camera views need ``evaluation`` (from :func:`run_evaluation`) and ``gt``. ``level`` and
+    ``title``: the report's heading (``llavida train`` makes it a section of its own report).
     """
     report_dir = Path(report_dir)
     report_dir.mkdir(parents=True, exist_ok=True)
     written = [report_dir / "horizons.png"]
     plot_horizons(out, written[0], compare, name)
     notes = []
-    figures = ["![L2 and collision per horizon](horizons.png)"]
+    figures = ["![L2 and collision per horizon, one column per protocol](horizons.png)"]
     if evaluation is not None and gt is not None and len(evaluation.gt_index):
-        picks = plot_worst_bev(evaluation, gt, report_dir / "worst_bev.png", k=worst)
+        picks = plot_worst_bev(evaluation, gt, report_dir / "worst_bev.png", k=worst, name=name)
         written.append(report_dir / "worst_bev.png")
-        figures.append("![Worst samples, BEV](worst_bev.png)")
+        figures.append(f"![{md_text(name)}: worst samples, BEV](worst_bev.png)")
         if dataset is not None:
-            note = plot_worst_front(evaluation, gt, picks, dataset, split, report_dir / "worst_front.png")
+            note = plot_worst_front(evaluation, gt, picks, dataset, split, report_dir / "worst_front.png", name=name)
             if note:
                 notes.append(note)
                 print(f"warning: {note}", file=sys.stderr)
             else:
                 written.append(report_dir / "worst_front.png")
-                figures.append("![Worst samples, front camera](worst_front.png)")
-    text = markdown(out, compare, name=name, evaluation=evaluation)
-    text += "\n## Figures\n\n" + "\n\n".join(figures) + "\n"
+                figures.append(f"![{md_text(name)}: worst samples, front camera](worst_front.png)")
+    text = markdown(out, compare, title=title, name=name, evaluation=evaluation, level=level, tables=tables)
+    text += f"\n{'#' * (level + 1)} Figures\n\n" + "\n\n".join(figures) + "\n"
     if notes:
         text += "\n" + "\n".join(f"Note: {n}" for n in notes) + "\n"
     write_text(report_dir / "report.md", text)

@@ -17,9 +17,11 @@ from llavida_core.inference.engine import PrefixCache, decode_texts, generate
 
 
 def progress(iterable, **kwargs):
+    """A terminal's bar of a step inside a stage (encoding, sampling, greedy answers), gone when done: the train
+    log keeps one bar per stage."""
     from tqdm.auto import tqdm
 
-    return tqdm(iterable, disable=None, **kwargs)
+    return tqdm(iterable, disable=None, leave=False, **kwargs)
 
 
 def batches(n: int, size: int) -> Iterable[tuple[int, range]]:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -36,11 +35,11 @@ class Sample:
     def complete_gt(self) -> bool:
         return bool(np.all(self.gt_mask > 0))
 
-    def target(self, occupancy: dict | None = None):
+    def target(self, occupancy: dict | None = None, sample_map=None):
         """What a reward scores an answer of this sample against (:class:`llavida_core.reward.Target`)."""
         from llavida_core.reward import Target
 
-        return Target(self.gt_traj, self.gt_mask, self.record, dict(occupancy or {}))
+        return Target(self.gt_traj, self.gt_mask, self.record, dict(occupancy or {}), sample_map)
 
 
 def message_text(message: dict) -> str:
@@ -79,16 +78,21 @@ def load_samples(dataset, split: str, limit: int | None = None) -> list[Sample]:
     return [sample_from_record(r, dataset.image_path) for r in records]
 
 
-def load_images(paths: list[str]) -> list:
-    from PIL import Image
+def pick(rows: list, limit: int | None, subset: str = "first") -> list:
+    """``limit`` of ``rows``: the first N (``subset="first"``) or N spread evenly over them (``"spread"``: every
+    scene, not the first few, when records go scene by scene; the eval stage's ``eval.subset``)."""
+    if limit is None or limit >= len(rows):
+        return rows
+    if subset == "spread":
+        return [rows[i * len(rows) // limit] for i in range(limit)]
+    return rows[:limit]
 
-    images = []
-    for p in paths:
-        if not Path(p).is_file():
-            raise UserError(f"image not found: {p}")
-        with Image.open(p) as im:
-            images.append(im.convert("RGB"))
-    return images
+
+def load_images(paths: list[str]) -> list:
+    """RGB images; a missing, damaged, truncated or oversized file is one line naming it (llavida_core/images.py)."""
+    from llavida_core.images import load_rgb
+
+    return [load_rgb(p) for p in paths]
 
 
 def encode_sample(loaded, sample: Sample, answer: str | None = None, *, with_answer: bool = True):

@@ -3,7 +3,6 @@ and the :class:`Runtime` they share (registry, backbone, dataset, loaded models)
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 from llavida_core.config import RunConfig
@@ -28,7 +27,10 @@ def check_run(cfg: RunConfig, registry) -> None:
     """What ``llavida train`` (and each run of ``compare`` / ``ablate``) checks before any stage starts: one
     line, exit 2, nothing written."""
     from llavida_core.reward import compose
+    from llavida_core.training.checkpoints import backbone_of
 
+    if cfg.backbone is None:  # a model llavida saved names its backbone (another one: check_model_type refuses)
+        cfg.backbone = backbone_of(cfg.model, None)
     if cfg.backbone is None:
         raise UserError("--backbone is required (or `backbone:` in --config)")
     if cfg.preset is None and cfg.model is None:
@@ -110,7 +112,7 @@ class Runtime:
     def samples(self, split: str, limit: int | None = None, *, evaluation: bool = False, subset: str = "first"):
         """A split's samples in record order; ``limit`` keeps the first N (``subset="first"``) or N spread
         evenly over the split (``"spread"``: every scene, not the first few, when records go scene by scene)."""
-        from llavida_core.training.data import load_samples
+        from llavida_core.training.data import load_samples, pick
 
         ds = self.eval_dataset() if evaluation else self.dataset()
         if not ds.has_split(split):
@@ -118,12 +120,7 @@ class Runtime:
         key = (split, evaluation)
         if key not in self._samples:
             self._samples[key] = load_samples(ds, split)
-        rows = self._samples[key]
-        if limit is None or limit >= len(rows):
-            return rows
-        if subset == "spread":
-            return [rows[i * len(rows) // limit] for i in range(limit)]
-        return rows[:limit]
+        return pick(self._samples[key], limit, subset)
 
     # ---------------------------------------------------------------- models
     def initial_model(self):
@@ -196,8 +193,9 @@ class Runtime:
     def targets(self, split: str, samples: list, reward) -> list:
         """Each sample's reward :class:`~llavida_core.reward.Target`, with its GT occupancy when ``reward``
         needs it (read from the dataset's ``gt/<split>.npz``)."""
+        maps = self.sample_maps(split, samples, reward) if reward.needs_map else [None] * len(samples)
         if not reward.needs_occupancy:
-            return [s.target() for s in samples]
+            return [s.target(None, m) for s, m in zip(samples, maps)]
         from llavida_core.evaluation.groundtruth import load_gt
 
         gt = load_gt(self.dataset().root, split=split)
@@ -205,10 +203,45 @@ class Runtime:
         missing = next((s.token for s in samples if s.token not in index), None)
         if missing is not None:
             raise UserError(f"{self.dataset().root}/gt/{split}.npz: no GT for sample {missing}")
-        return [s.target({p: m[index[s.token]] for p, m in gt.occ.items()}) for s in samples]
+        return [s.target({p: occ[index[s.token]] for p, occ in gt.occ.items()}, m) for s, m in zip(samples, maps)]
+
+    def sample_maps(self, split: str, samples: list, reward) -> list:
+        """Each sample's :class:`~llavida_core.evaluation.map_metrics.SampleMap` (None where it has no map)."""
+        from llavida_core.evaluation.map_gt import load_map_gt, map_path
+        from llavida_core.evaluation.map_metrics import SampleMap
+
+        root = self.dataset().root
+        map_gt = load_map_gt(root, split, [s.token for s in samples])
+        if map_gt is None:
+            raise UserError(f"rewards {', '.join(reward.names)}: {map_path(root, split)} does not exist (the dataset "
+                            f"was built without a map expansion); drop the map rewards or add maps/expansion")
+        return [SampleMap.of(map_gt, i) if map_gt.has_map[i] else None for i in range(len(samples))]
 
     def callbacks(self, stage: str) -> list:
         return list(self._callbacks.get(stage, ()))
+
+
+def synthetic_root(ctx: Context) -> Path:
+    """``RUN/synthetic``: synthesised in llavida's own ``RUN/.partial/synthetic``, renamed when complete; a
+    ``RUN/synthetic`` without the marker is not llavida's and is refused, never replaced."""
+    from llavida_core.paths import remove_own_tree
+    from llavida_core.training.pipeline import MARKER, SYNTHETIC_DIR, check_replaceable
+
+    root = ctx.run_dir / SYNTHETIC_DIR
+    if (root / MARKER).is_file():
+        return root
+    check_replaceable(root)
+    from llavida_core.data.synth import synthesize
+
+    syn, stage = ctx.config.data.synthetic, ctx.run_dir / ".partial" / SYNTHETIC_DIR
+    remove_own_tree(stage, "partial synthetic folder")
+    summary = synthesize(stage, scenes=syn.scenes, version=ctx.config.data.version, seed=syn.seed,
+                         density=syn.density, image_size=tuple(syn.image_size), progress=True,
+                         render_cameras=("CAM_FRONT",) if syn.render == "front" else None)
+    write_json(stage / MARKER, {"synthesize": {k: summary[k] for k in ("version", "seed", "density", "splits")}})
+    check_replaceable(root)
+    stage.rename(root)
+    return root
 
 
 def run_build(ctx: Context) -> None:
@@ -219,22 +252,7 @@ def run_build(ctx: Context) -> None:
     rt: Runtime = ctx.state["runtime"]
     dataroot = cfg.data.dataroot
     if dataroot is None:
-        dataroot = ctx.run_dir / "synthetic"
-        if not (dataroot / "COMPLETE").is_file():
-            from llavida_core.data.synth import synthesize
-
-            syn = cfg.data.synthetic
-            stage = ctx.run_dir / ".partial" / "synthetic"
-            if stage.exists():
-                shutil.rmtree(stage)
-            summary = synthesize(stage, scenes=syn.scenes, version=cfg.data.version, seed=syn.seed,
-                                 density=syn.density, image_size=tuple(syn.image_size), progress=True,
-                                 render_cameras=("CAM_FRONT",) if syn.render == "front" else None)
-            write_json(stage / "COMPLETE", {"synthesize": {k: summary[k] for k in ("version", "seed", "density",
-                                                                                 "splits")}})
-            if dataroot.exists():
-                shutil.rmtree(dataroot)
-            stage.rename(dataroot)
+        dataroot = synthetic_root(ctx)
     elif not Path(dataroot).is_dir():
         raise UserError(f"--dataroot not found: {dataroot}")
     options = cfg.data.options  # validated with the config, before anything was written
@@ -262,16 +280,16 @@ def make_pipeline(run_dir, config: RunConfig, registry, *, callbacks: dict | Non
 
 
 def run_recipe(run_dir, cfg: RunConfig, registry, names, *, callbacks=None) -> dict:
-    """The stages ``names`` of ``llavida train`` in ``run_dir`` (progress on stderr from the main process)."""
+    """The stages ``names`` of ``llavida train`` in ``run_dir`` (progress on stderr from the main process;
+    transformers' per-load bars and known noisy warnings off: ``llavida_core/console.py``)."""
     import sys
+
+    from llavida_core.console import quiet_libraries
 
     def log(msg: str) -> None:
         if is_main():
             print(msg, file=sys.stderr, flush=True)
 
     pipeline = make_pipeline(Path(run_dir), cfg, registry, callbacks=callbacks)
-    status = pipeline.run(names, log=log)
-    report = Path(run_dir) / "eval" / "report.md"
-    if "eval" in names and report.is_file() and is_main():
-        print(f"report: {report}")
-    return status
+    with quiet_libraries():
+        return pipeline.run(names, log=log)

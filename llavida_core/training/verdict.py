@@ -18,14 +18,20 @@ VERDICT_BASELINES = ("constant-velocity", "ego-mlp")
 PROTOCOL_NAMES = {"uniad": "UniAD", "stp3": "ST-P3"}
 
 
-def standstill_out(parsed: dict, gt) -> dict:
-    """The evaluator's OUT of ``parsed`` (token -> ParsedAnswer) with unparsed answers as standing still."""
+def standstill_evaluation(parsed: dict, gt):
+    """The evaluator's :class:`Evaluation` of ``parsed`` (token -> ParsedAnswer) with unparsed answers as
+    standing still; its ``out`` carries ``parse_rate``."""
     from llavida_core.evaluation.evaluator import run_evaluation
 
     preds = {t: (p.trajectory if p.ok else STANDSTILL) for t, p in parsed.items()}
-    out = run_evaluation(preds, gt, allow_missing=True).out
-    out["parse_rate"] = sum(p.ok for p in parsed.values()) / len(parsed) if parsed else 0.0
-    return out
+    evaluation = run_evaluation(preds, gt, allow_missing=True)
+    evaluation.out["parse_rate"] = sum(p.ok for p in parsed.values()) / len(parsed) if parsed else 0.0
+    return evaluation
+
+
+def standstill_out(parsed: dict, gt) -> dict:
+    """The OUT of :func:`standstill_evaluation`."""
+    return standstill_evaluation(parsed, gt).out
 
 
 def _avg(out: dict | None, protocol: str) -> float | None:
