@@ -188,3 +188,39 @@ def test_front_camera_projection_puts_the_road_ahead_below_the_horizon():
     assert abs(uv[0, 0] - 816.3) < 30 and abs(uv[1, 0] - 816.3) < 30  # straight ahead: image centre column
     assert uv[0, 1] > uv[1, 1] > 491.5  # nearer ground is lower in the image, all below the horizon
     assert uv[2, 0] > uv[0, 0]  # x right in BEV is right in the image
+
+
+def test_evaluate_compare_pairs_on_shared_tokens(dataset, tmp_path, capsys):
+    from llavida_core.data.npz import save_arrays
+    from llavida_core.evaluation import per_sample
+    from llavida_core.evaluation.comparisons import per_sample_path
+
+    for kind in ("constant-velocity", "constant-velocity-yaw"):
+        cli(["baseline", "--kind", kind, "--dataset", str(dataset), "--output", str(tmp_path / f"{kind}.json")], capsys)
+    a = tmp_path / "a.json"
+    code, _, err = cli(["evaluate", "--predictions", str(tmp_path / "constant-velocity.json"), "--gt-dir",
+                        str(dataset), "--output", str(a)], capsys)
+    assert code == 0, err
+    kept = per_sample.read(per_sample_path(a))
+    assert kept["uniad_l2"].shape[1] == 6 and kept["parsed"].all()
+    code, out, err = cli(["evaluate", "--predictions", str(tmp_path / "constant-velocity-yaw.json"), "--gt-dir",
+                          str(dataset), "--output", str(tmp_path / "b.json"), "--name", "yaw",
+                          "--compare", f"cv={a}"], capsys)
+    assert code == 0, err
+    line = next(x for x in out.splitlines() if x.startswith("paired on"))
+    assert f"paired on {len(kept['tokens'])} shared tokens: yaw vs cv: UniAD avg L2" in line
+    assert line.endswith(("better", "worse", "not distinguishable"))
+    # a per-sample file of other samples shares no token with these: one line, exit 2
+    other = dict(kept)
+    other["tokens"] = np.array([f"x{i}" for i in range(len(kept["tokens"]))])
+    save_arrays(per_sample_path(a), other)
+    code, _, err = cli(["evaluate", "--predictions", str(tmp_path / "constant-velocity-yaw.json"), "--gt-dir",
+                        str(dataset), "--compare", f"cv={a}"], capsys)
+    assert code == 2 and "share no sample token" in err and len(err.strip().splitlines()) == 1
+    # a hand-edited per-sample file: one line naming the file and field
+    other = dict(kept)
+    other["uniad_l2"] = -kept["uniad_l2"]
+    save_arrays(per_sample_path(a), other)
+    code, _, err = cli(["evaluate", "--predictions", str(tmp_path / "constant-velocity-yaw.json"), "--gt-dir",
+                        str(dataset), "--compare", f"cv={a}"], capsys)
+    assert code == 2 and "'uniad_l2'" in err and "negative" in err

@@ -45,7 +45,7 @@ def test_paired_interval_covers_the_true_mean_about_95_percent():
     for k in range(trials):
         a = rng.exponential(1.0, 60)
         b = a + 0.3 + rng.normal(0, 1.0, 60)  # the true mean difference is 0.3
-        c = stats.paired(a, b, n_resamples=1000, seed=k, method="percentile")
+        c = stats.paired(a, b, n_resamples=1000, seed=k)
         hits += c.diff_low <= 0.3 <= c.diff_high
     assert 0.90 <= hits / trials <= 0.99
 
@@ -81,3 +81,17 @@ def test_a_zero_mean_gives_no_relative_change_and_json_ready_output():
     assert d["rel"] is None and d["diff"] == pytest.approx(10.0)
     json.dumps(d, allow_nan=False)
     assert "(difference)" in stats.sentence("B", "A", "collision", c)
+
+
+def test_our_paired_percentile_interval_is_scipys():
+    from scipy.stats import bootstrap
+
+    rng = np.random.default_rng(6)
+    a = rng.gamma(2.0, 0.5, 400)
+    b = a * 0.95 + rng.normal(0, 0.3, 400)
+    ours = stats.paired(a, b, n_resamples=20000)
+    ref = bootstrap((a, b), lambda x, y, axis=-1: np.mean(y, axis=axis) - np.mean(x, axis=axis), paired=True,
+                    vectorized=True, n_resamples=20000, method="percentile", random_state=np.random.default_rng(7))
+    width = ref.confidence_interval.high - ref.confidence_interval.low
+    assert abs(ours.diff_low - ref.confidence_interval.low) < 0.05 * width  # Monte-Carlo error only
+    assert abs(ours.diff_high - ref.confidence_interval.high) < 0.05 * width

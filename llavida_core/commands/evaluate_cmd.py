@@ -38,7 +38,10 @@ def _check_outputs(output: Path | None, report: Path | None, inputs: list) -> No
     from llavida_core.paths import check_output_dir, check_output_file
 
     if output is not None:
+        from llavida_core.evaluation.comparisons import per_sample_path
+
         check_output_file(output, inputs=inputs)
+        check_output_file(per_sample_path(output), inputs=inputs)
     if report is not None:
         check_output_dir(report, "--report", inputs=inputs, files=REPORT_FILES)
 
@@ -62,7 +65,8 @@ def evaluate_command(
         bool, typer.Option("--allow-missing", help="Score covered tokens only.")
     ] = False,
     output: Annotated[
-        Path | None, typer.Option("--output", help="Write OUT.json here (else print it).")
+        Path | None, typer.Option("--output", help="Write OUT.json here, its per-sample scores beside it "
+                                  "(OUT.per_sample.npz).")
     ] = None,
     report: Annotated[
         Path | None, typer.Option("--report", help="Write report.md and plots into this folder.")
@@ -71,7 +75,8 @@ def evaluate_command(
         Path | None, typer.Option("--dataset", help="Dataset dir, to draw on the front camera image.")
     ] = None,
     compare: Annotated[
-        list[str] | None, typer.Option("--compare", help="NAME=OUT.json of another run for Table 1.")
+        list[str] | None, typer.Option("--compare", help="NAME=OUT.json of another run: a row of Table 1, and "
+                                       "a paired interval when OUT.per_sample.npz lies beside it.")
     ] = None,
     name: Annotated[
         str, typer.Option("--name", help="Row name of these predictions in the report.")
@@ -107,10 +112,13 @@ def evaluate_command(
         )
         for token, reason in list(evaluation.unparsed_reasons.items())[:5]:
             print(f"  unparsed {token}: {reason}", file=sys.stderr)
+    paired = _pair_with_others(evaluation, gt, output, name, compare or [])
     if output is not None:
         write_json(output, out)
     if report is not None:
         write_report(out, report, evaluation, gt, dataset, split, others, name)
+    for line in paired:  # on stderr with --json, so stdout stays one JSON document
+        print(line, file=sys.stderr if as_json else sys.stdout)
     if as_json:
         typer.echo(dumps(out, indent=2))
         return
@@ -119,6 +127,24 @@ def evaluate_command(
     baselines = _baselines_to_beat(gt_dir if gt_format == "llavida" else None, split, gt, evaluation, protocols)
     for line in evaluate_summary(out, name, baselines, total=len(gt), others=others, output=output, report=report):
         typer.echo(line)
+
+
+def _pair_with_others(evaluation, gt, output: Path | None, name: str, compare: list[str]) -> list[str]:
+    """Keep this evaluation's per-sample scores beside ``--output`` (``OUT.per_sample.npz``) and pair it with
+    each ``--compare`` OUT whose own per-sample file lies beside it, on their shared tokens: the lines to print
+    (a pair that shares no token is one line, exit 2)."""
+    from llavida_core.evaluation import per_sample
+    from llavida_core.evaluation.comparisons import against_files, per_sample_path
+
+    ours = per_sample.from_evaluation(evaluation, gt)
+    if output is not None:
+        per_sample.write(per_sample_path(output), ours)
+    block, notes = against_files(ours, name, {n: p for n, _, p in (c.partition("=") for c in compare)})
+    lines = [f"note: {n}" for n in notes]
+    for entry in block.values():
+        lines.append(f"paired on {entry['samples']} shared tokens: {entry['uniad_l2']['sentence']}"
+                     if "uniad_l2" in entry else f"paired on {entry['samples']} shared tokens")
+    return lines
 
 
 def _baselines_to_beat(dataset: Path | None, split: str, gt, evaluation, protocols) -> dict[str, dict]:

@@ -8,15 +8,14 @@ Everything is seeded: the same inputs give the same bounds. Lower is better for 
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
-N_RESAMPLES = 4000
+N_RESAMPLES = 2000  # the issue's minimum: 6019 samples x 3 seeds within 5 s
 CONFIDENCE = 0.95
 SEED = 0
-METHOD = "BCa"
+METHOD = "paired percentile"
 WORDS = {"better": "better", "worse": "worse", "tie": "not distinguishable"}
 
 
@@ -60,33 +59,24 @@ def _decide(d_low: float, d_high: float, r_low: float, r_high: float) -> str:
     return _verdict(d_low, d_high)
 
 
-def _interval(data, statistic, n_resamples: int, seed: int, method: str) -> tuple[float, float]:
-    from scipy.stats import bootstrap
-
-    values = [np.asarray(d, dtype=np.float64) for d in data]
-    if all(np.all(v == v[0]) for v in values) or len(values[0]) < 2:
-        point = float(statistic(*values, axis=-1))  # no spread: the interval is the point (BCa would be NaN)
-        return point, point
-    with warnings.catch_warnings():  # BCa on near-degenerate data warns, then falls back below
-        warnings.simplefilter("ignore")
-        res = bootstrap(values, statistic, paired=True, vectorized=True, n_resamples=n_resamples,
-                        confidence_level=CONFIDENCE, method=method, random_state=np.random.default_rng(seed))
-    low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
-    if not (math.isfinite(low) and math.isfinite(high)):  # BCa degenerates on near-constant data
-        res = bootstrap(values, statistic, paired=True, vectorized=True, n_resamples=n_resamples,
-                        confidence_level=CONFIDENCE, method="percentile", random_state=np.random.default_rng(seed))
-        low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
-    return low, high
+def _resampled_means(a: np.ndarray, b: np.ndarray, n_resamples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Means of a and b over ``n_resamples`` paired resamples (the same sample indices for both), in chunks."""
+    rng = np.random.default_rng(seed)
+    n = len(a)
+    ma, mb = np.empty(n_resamples), np.empty(n_resamples)
+    chunk = max(1, 2_000_000 // n)  # bounds the index array to ~16 MB
+    for start in range(0, n_resamples, chunk):
+        k = min(chunk, n_resamples - start)
+        idx = rng.integers(0, n, size=(k, n), dtype=np.int32)
+        ma[start:start + k] = np.take(a, idx).sum(axis=1) / n
+        mb[start:start + k] = np.take(b, idx).sum(axis=1) / n
+    return ma, mb
 
 
-def _diff(a, b, axis=-1):
-    return np.mean(b, axis=axis) - np.mean(a, axis=axis)
-
-
-def _rel(a, b, axis=-1):
-    ma = np.mean(a, axis=axis)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return 100.0 * (np.mean(b, axis=axis) / ma - 1.0)
+def _percentiles(values: np.ndarray) -> tuple[float, float]:
+    q = [(1 - CONFIDENCE) / 2 * 100, (1 + CONFIDENCE) / 2 * 100]
+    low, high = np.percentile(values, q)
+    return float(low), float(high)
 
 
 def wilcoxon_p(a, b) -> float | None:
@@ -99,21 +89,29 @@ def wilcoxon_p(a, b) -> float | None:
     return float(wilcoxon(d, zero_method="wilcox").pvalue)
 
 
-def paired(a, b, n_resamples: int = N_RESAMPLES, seed: int = SEED, method: str = METHOD) -> Comparison:
-    """b against a, paired sample for sample: mean difference and relative change with their intervals."""
+def paired(a, b, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> Comparison:
+    """b against a, paired sample for sample: mean difference and relative change with their 95 % percentile
+    intervals over the same resamples (scipy's ``bootstrap(paired=True, method="percentile")`` computes the
+    same interval; ours draws the indices once for both statistics, which keeps 6019 samples x 3 seeds within
+    the statistics budget; tests/test_stats.py checks the two agree)."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     if a.shape != b.shape or a.ndim != 1 or len(a) == 0:
         raise ValueError(f"paired scores need two equal 1-D arrays, got {a.shape} and {b.shape}")
-    d_low, d_high = _interval((a, b), _diff, n_resamples, seed, method)
     ma, mb = float(a.mean()), float(b.mean())
-    if ma == 0:
-        rel = r_low = r_high = math.nan
+    if np.all(b - a == (b - a)[0]):  # a constant shift (or equal systems): the interval is the point
+        d_low = d_high = mb - ma
+        rel = r_low = r_high = 100.0 * (mb / ma - 1.0) if ma else math.nan
     else:
-        rel = 100.0 * (mb / ma - 1.0)
-        r_low, r_high = _interval((a, b), _rel, n_resamples, seed, method)
+        ra, rb = _resampled_means(a, b, n_resamples, seed)
+        d_low, d_high = _percentiles(rb - ra)
+        rel = 100.0 * (mb / ma - 1.0) if ma else math.nan
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r_low, r_high = _percentiles(100.0 * (rb / ra - 1.0)) if ma else (math.nan, math.nan)
+        if not (math.isfinite(r_low) and math.isfinite(r_high)):
+            r_low = r_high = math.nan
     return Comparison(len(a), ma, mb, mb - ma, d_low, d_high, rel, r_low, r_high, wilcoxon_p(a, b),
-                      _decide(d_low, d_high, r_low, r_high), method, n_resamples, CONFIDENCE)
+                      _decide(d_low, d_high, r_low, r_high), METHOD, n_resamples, CONFIDENCE)
 
 
 def hierarchical(a, b, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> Comparison:
@@ -140,9 +138,8 @@ def hierarchical(a, b, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> Comp
         diffs[start:start + k] = mb - ma
         with np.errstate(divide="ignore", invalid="ignore"):
             rels[start:start + k] = 100.0 * (mb / ma - 1.0)
-    q = [(1 - CONFIDENCE) / 2 * 100, (1 + CONFIDENCE) / 2 * 100]
-    d_low, d_high = (float(v) for v in np.percentile(diffs, q))
-    r_low, r_high = (float(v) for v in np.percentile(rels, q))
+    d_low, d_high = _percentiles(diffs)
+    r_low, r_high = _percentiles(rels)
     ma, mb = float(a.mean()), float(b.mean())
     rel = 100.0 * (mb / ma - 1.0) if ma else math.nan
     return Comparison(n, ma, mb, mb - ma, d_low, d_high, rel, r_low, r_high, wilcoxon_p(a.mean(0), b.mean(0)),
