@@ -60,8 +60,9 @@ def evaluate_summary(out: dict, name: str, baselines: dict[str, dict], *, total:
     many those are, the baselines on the same samples, the ``--compare`` rows, where the JSON / report went."""
     cov = out.get("coverage") or {}
     scored = next((out[p]["num_samples"] for p in ("uniad", "stp3") if isinstance(out.get(p), dict)), 0)
+    answered = scored + cov.get("unparsed", 0)  # the parse rate is of the answers given, not of the whole split
     lines = [f"{name}: avg L2 {l2_text(out)} on {scored} of {total} samples "
-             f"({100 * scored / total if total else 0:.0f} % parse; {cov.get('unparsed', 0)} unparsed, "
+             f"({100 * scored / answered if answered else 0:.0f} % parse; {cov.get('unparsed', 0)} unparsed, "
              f"{cov.get('missing', 0)} missing)"]
     lines += baseline_lines(baselines)
     if others:

@@ -333,3 +333,15 @@ def test_stage_prerequisites_count_complete_stages(tmp_path):
         pipeline.check_prerequisites(["tpo", "eval"])
     # a pipeline without some stage cannot need it (experiments' build-only one, stage tests' own stages)
     Pipeline(tmp_path / "new", RunConfig(), {"sft": lambda ctx: None}).check_prerequisites(["sft"])
+
+
+def test_evaluate_summary_parse_rate_counts_answers_not_the_split():
+    from llavida_core.summary import evaluate_summary
+
+    block = {"l2": {"avg": 1.0}, "num_samples": 8}
+    out = {"uniad": block, "stp3": block, "coverage": {"unparsed": 0, "missing": 872}}
+    line = evaluate_summary(out, "m", {}, total=880, others={}, output=None, report=None)[0]
+    assert "on 8 of 880 samples (100 % parse; 0 unparsed, 872 missing)" in line
+    out["coverage"]["unparsed"] = 8
+    line = evaluate_summary(out, "m", {}, total=880, others={}, output=None, report=None)[0]
+    assert "(50 % parse; 8 unparsed" in line
