@@ -139,7 +139,7 @@ def hierarchical(a, b, n_resamples: int = N_RESAMPLES, seed: int = SEED) -> Comp
         with np.errstate(divide="ignore", invalid="ignore"):
             rels[start:start + k] = 100.0 * (mb / ma - 1.0)
     d_low, d_high = _percentiles(diffs)
-    r_low, r_high = _percentiles(rels)
+    r_low, r_high = _percentiles(rels) if np.isfinite(rels).all() else (math.nan, math.nan)  # a zero mean
     ma, mb = float(a.mean()), float(b.mean())
     rel = 100.0 * (mb / ma - 1.0) if ma else math.nan
     return Comparison(n, ma, mb, mb - ma, d_low, d_high, rel, r_low, r_high, wilcoxon_p(a.mean(0), b.mean(0)),
