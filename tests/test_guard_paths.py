@@ -330,3 +330,17 @@ def test_json_output_never_holds_nan(tmp_path, capsys):
     code, err = _cli(["perception", "check", "--detections", str(tmp_path / "d.json"), "--dataroot", str(tmp_path),
                       "--min-score", "nan", "--json"], capsys)
     _one_line(code, err, "--min-score must be a finite number")
+
+
+def test_a_stage_model_folder_planted_as_a_symlink_is_refused_and_its_target_kept(tmp_path):
+    from llavida_core.training.checkpoints import save_model
+
+    target = tmp_path / "users_folder"
+    target.mkdir()
+    (target / "thesis.tex").write_text("mine")
+    model_dir = tmp_path / "partial" / "model"
+    model_dir.parent.mkdir()
+    model_dir.symlink_to(target, target_is_directory=True)
+    with pytest.raises(UserError, match="symbolic link"):
+        save_model(object(), model_dir, backbone="qwen25vl", data_options=None, stage="sft")
+    assert (target / "thesis.tex").read_text() == "mine"

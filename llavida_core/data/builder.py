@@ -488,7 +488,8 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
         _assemble_gt(output / "gt" / f"{sp}.npz", files)
         map_file = output / "gt" / f"map_{sp}.npz"
         if maps is None:
-            map_file.unlink(missing_ok=True)  # of an earlier build with the expansion
+            if map_file.is_file() or map_file.is_symlink():  # of an earlier build with the expansion (a link:
+                map_file.unlink()  # the link goes, never its target)
         else:
             map_expansion.assemble(map_file, [_map_part(output, sp, s["name"]) for s in splits[sp]],
                                    output / "gt" / f"{sp}.npz")

@@ -20,11 +20,10 @@ def save_model(loaded, directory, *, backbone: str, data_options, stage: str, ex
     """Save a stage's model (``dtype``: cast the saved weights, None: as they are) with its training record
     (``data_options``: the dataset's :class:`~llavida_core.data.options.BuildOptions`) and the sha256 of every
     file beside it. ``directory`` is the stage's own: what a save cut short by a kill left there is removed."""
-    import shutil
+    from llavida_core.paths import remove_own_tree
 
     directory = Path(directory)
-    if directory.exists():
-        shutil.rmtree(directory)
+    remove_own_tree(directory, "stage model folder")  # never through a symlink planted there
     directory.mkdir(parents=True)
     model = loaded.model
     if hasattr(model, "merge_and_unload"):  # a LoRA model: save merged full weights (loadable as is)
