@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 
+from llavida_core.evaluation import protocols
+
 PROTOCOLS = ("stp3", "uniad")
 HORIZONS = ("1s", "2s", "3s")
 HORIZON_STEPS = (1, 3, 5)  # step index of 1 s, 2 s, 3 s (steps are 0.5 s apart)
@@ -49,10 +51,9 @@ BOX_CELLS = ego_box_cells()
 
 def protocol_x(traj_bev: np.ndarray, protocol: str) -> np.ndarray:
     """The trajectory as the protocol's collision tests see it: ST-P3 negates x once, UniAD not at all."""
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; known: {', '.join(PROTOCOLS)}")
+    spec = protocols.get(protocol)
     out = np.array(traj_bev, dtype=np.float64)
-    if protocol == "stp3":
+    if spec.negate_x:
         out[..., 0] = -out[..., 0]
     return out
 
@@ -87,7 +88,7 @@ def lookup(packed: np.ndarray, rows: np.ndarray, cols: np.ndarray, protocol: str
     ``packed`` is (N, 6, 200, 25); ``rows``/``cols`` are (N, 6, ...). ST-P3 maps are stored image-like and
     the reference flips them on both axes before testing, so its cell (r, c) is stored cell (199-r, 199-c).
     """
-    if protocol == "stp3":
+    if protocols.get(protocol).flip_maps:
         rows, cols = GRID - 1 - rows, GRID - 1 - cols
     n = np.arange(rows.shape[0]).reshape((-1,) + (1,) * (rows.ndim - 1))
     t = np.arange(rows.shape[1]).reshape((1, -1) + (1,) * (rows.ndim - 2))
@@ -121,10 +122,10 @@ def _column_means(values: np.ndarray) -> list[float]:
 
 def horizon_values(per_step: list[float], protocol: str, scale: float = 1.0) -> dict[str, float]:
     """1 s / 2 s / 3 s and their mean: UniAD reads the step at the horizon, ST-P3 averages steps 0..horizon."""
+    spec = protocols.get(protocol)
     out = {}
     for name, k in zip(HORIZONS, HORIZON_STEPS):
-        value = per_step[k] if protocol == "uniad" else sum(per_step[: k + 1]) / (k + 1)
-        out[name] = value * scale
+        out[name] = spec.horizon(per_step, k) * scale
     out["avg"] = (out["1s"] + out["2s"] + out["3s"]) / 3
     return out
 

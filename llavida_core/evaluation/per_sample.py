@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from llavida_core.errors import UserError
+from llavida_core.evaluation import protocols
 from llavida_core.evaluation.metrics import HORIZON_STEPS, N_STEPS, PROTOCOLS
 
 MAP_KEYS = ("map_scored", "curb", "dac", "pdms")
@@ -88,20 +89,21 @@ def read(path) -> dict:
     return _check(path, arrays)
 
 
+def _sample_avg(values: np.ndarray, protocol: str) -> np.ndarray:
+    """(N,) the mean over the 1/2/3 s horizons of (N, 6) per-step values, as the protocol reads a horizon."""
+    if not protocols.get(protocol).cumulative:
+        return values[:, list(HORIZON_STEPS)].mean(axis=1)
+    return np.mean([values[:, : k + 1].mean(axis=1) for k in HORIZON_STEPS], axis=0)
+
+
 def sample_avg_l2(arrays: dict, protocol: str) -> np.ndarray:
     """(N,) each sample's avg L2 under the protocol; their mean is the reported ``l2.avg``."""
-    l2 = arrays[f"{protocol}_l2"]
-    if protocol == "uniad":
-        return l2[:, list(HORIZON_STEPS)].mean(axis=1)
-    return np.mean([l2[:, : k + 1].mean(axis=1) for k in HORIZON_STEPS], axis=0)
+    return _sample_avg(arrays[f"{protocol}_l2"], protocol)
 
 
 def sample_avg_collision(arrays: dict, protocol: str) -> np.ndarray:
     """(N,) each sample's avg collision rate (%) under the protocol; their mean is ``collision.avg``."""
-    col = arrays[f"{protocol}_collision"].astype(np.float64)
-    if protocol == "uniad":
-        return 100.0 * col[:, list(HORIZON_STEPS)].mean(axis=1)
-    return 100.0 * np.mean([col[:, : k + 1].mean(axis=1) for k in HORIZON_STEPS], axis=0)
+    return 100.0 * _sample_avg(arrays[f"{protocol}_collision"].astype(np.float64), protocol)
 
 
 def shared(a: dict, b: dict, what_a: str = "a", what_b: str = "b") -> tuple[np.ndarray, np.ndarray]:

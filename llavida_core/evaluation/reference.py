@@ -12,6 +12,8 @@ from functools import cache
 
 import numpy as np
 
+from llavida_core.evaluation import protocols
+
 _GRID, _RES, _START = 200, 0.5, -50.0
 _BX = _START + _RES / 2  # centre of cell 0
 _LENGTH, _WIDTH = 4.084, 1.85
@@ -49,8 +51,9 @@ def _box_collides(x: float, y: float, occ_t: np.ndarray, cells) -> bool:
 
 def evaluate_sample(pred, gt, mask, occ_stored: np.ndarray, protocol: str, cells) -> dict:
     """One sample: per-step L2, box and point collisions (GT-box steps excluded), GT box collisions."""
-    occ = np.flip(occ_stored, axis=(1, 2)) if protocol == "stp3" else occ_stored
-    sign = -1.0 if protocol == "stp3" else 1.0
+    spec = protocols.get(protocol)
+    occ = np.flip(occ_stored, axis=(1, 2)) if spec.flip_maps else occ_stored
+    sign = -1.0 if spec.negate_x else 1.0
     l2, box, point, gt_box = [], [], [], []
     for t in range(6):
         px, py = float(pred[t][0]), float(pred[t][1])
@@ -66,10 +69,10 @@ def evaluate_sample(pred, gt, mask, occ_stored: np.ndarray, protocol: str, cells
 
 
 def _horizons(per_step: list[float], protocol: str, scale: float = 1.0) -> dict[str, float]:
+    spec = protocols.get(protocol)
     out = {}
     for name, k in (("1s", 1), ("2s", 3), ("3s", 5)):
-        value = per_step[k] if protocol == "uniad" else sum(per_step[: k + 1]) / (k + 1)
-        out[name] = value * scale
+        out[name] = spec.horizon(per_step, k) * scale
     out["avg"] = (out["1s"] + out["2s"] + out["3s"]) / 3
     return out
 
