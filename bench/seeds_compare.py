@@ -38,6 +38,9 @@ def _metric(runs: list[dict], key: str) -> np.ndarray:
     if key == "ccr":  # over the samples with a map and a complete future (the same for every system: data only)
         scored = runs[0]["map_scored"]
         return np.stack([sample_ccr(r)[scored] for r in runs])
+    if key in ("dac", "pdms"):  # percent of the scored samples (higher is better)
+        scored = runs[0]["map_scored"]
+        return np.stack([100.0 * r[key][scored].astype(np.float64) for r in runs])
     return np.stack([per_sample.sample_avg_l2(r, key) for r in runs])
 
 
@@ -60,13 +63,14 @@ def main() -> None:
     pairs += [(o, base) for o in ["sft", *objectives] for base in ("constant-velocity", "ego-mlp")]
     result = {"seeds": len(first), "comparisons": {}, "means": {}}
     for name, runs in systems.items():
-        result["means"][name] = {k: float(_metric(runs, k).mean()) for k in ("uniad", "stp3", "ccr")}
+        result["means"][name] = {k: float(_metric(runs, k).mean()) for k in ("uniad", "stp3", "ccr", "dac", "pdms")}
     for b, a in pairs:
         for key, label in (("uniad", "UniAD avg L2"), ("ccr", "CCR")):
             c = stats.hierarchical(_metric(systems[a], key), _metric(systems[b], key))
             result["comparisons"][f"{b}_vs_{a}_{key}"] = {**c.as_dict(), "sentence": stats.sentence(b, a, label, c)}
     for name, m in result["means"].items():
-        print(f"{name}: UniAD {m['uniad']:.3f} m, ST-P3 {m['stp3']:.3f} m, CCR {m['ccr']:.2f} %")
+        print(f"{name}: UniAD {m['uniad']:.3f} m, ST-P3 {m['stp3']:.3f} m, CCR {m['ccr']:.2f} %, "
+              f"DAC {m['dac']:.1f} %, PDMS {m['pdms']:.1f}")
     for entry in result["comparisons"].values():
         print(entry["sentence"])
     if args.json:

@@ -31,6 +31,7 @@ from pathlib import Path
 
 from llavida_core.config import RunConfig, resolve
 from llavida_core.errors import UserError
+from llavida_core.experiments_intervals import intervals
 from llavida_core.experiments_report import COMPONENTS, STAGE_TITLES
 from llavida_core.io import read_json, write_json
 
@@ -462,6 +463,7 @@ def compare(out, specs: list[RunSpec], registry, names: list[str], *,
     result = {"backbones": rows, "baselines": _first_baselines(out, specs), "settings": settings(specs, names)}
     if objectives:
         result["settings"]["objectives"] = objectives
+    result["intervals"] = intervals([out], [rows], "compare", objectives=bool(objectives))
     write_outputs(out, "comparison", result, kind="compare")
     return result
 
@@ -481,6 +483,7 @@ def ablate(out, specs: list[RunSpec], full: RunConfig, registry, names: list[str
         rows[spec.name] = {"components": {c: getattr(kept, c) for c in COMPONENTS}, **rows[spec.name]}
     result = {"backbone": cfg.backbone, "ablations": rows, "baselines": _first_baselines(out, specs),
               "settings": settings(specs, names)}
+    result["intervals"] = intervals([out], [rows], "ablate")
     notes = label_side_notes(cfg, [s.name for s in specs], rows)
     for note in notes:
         log(f"note: {note}")

@@ -97,8 +97,14 @@ def compare_markdown(result: dict) -> str:
                 f"{_num(_avg(r, 'stp3', 'collision'))}/{_num(_avg(r, 'uniad', 'collision'))}"]
                for name, r in {**rows, **base}.items()]
     lines += _table(["Backbone", "L2 (S/U) (m)", "CR (S/U) (%)"], compact)
-    lines += ["", "![3 s averages](comparison.png)", ""]
+    lines += ["", *_intervals(result, "Backbone"), "![3 s averages](comparison.png)", ""]
     return "\n".join(lines)
+
+
+def _intervals(result: dict, what: str) -> list[str]:
+    from llavida_core.experiments_intervals import markdown
+
+    return markdown(result["intervals"], what) if result.get("intervals") else []
 
 
 def _marks(row: dict) -> list[str]:
@@ -122,7 +128,7 @@ def ablation_markdown(result: dict, notes: list[str] = ()) -> str:
     lines += _table([*titles, "L2 UniAD (m)", "L2 ST-P3 (m)", "Col. UniAD (%)", "Col. ST-P3 (%)"],
                     compact)
     lines += [""] + [f"Note: {n}" for n in notes] + ([""] if notes else [])
-    lines += ["![3 s averages](ablation.png)", ""]
+    lines += [*_intervals(result, "Ablation"), "![3 s averages](ablation.png)", ""]
     return "\n".join(lines)
 
 

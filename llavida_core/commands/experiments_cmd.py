@@ -12,6 +12,23 @@ from llavida_core.commands.config_cmd import PROFILE_HELP
 STAGES_HELP = "Comma-separated, e.g. sft,eval: any of build, sft, pairs, tpo, grpo, eval."
 
 
+def _seeds(text: str | None, seed: int | None) -> list[int] | None:
+    from llavida_core.errors import UserError
+    from llavida_core.training.seeds import parse_seeds
+
+    seeds = parse_seeds(text)
+    if seeds is not None and seed is not None:
+        raise UserError("give either --seed or --seeds, not both")
+    return seeds
+
+
+def _reseeded(specs, seed: int):
+    """The same runs with another run seed (model init, sampling, training order; not the data's)."""
+    from llavida_core.experiments import RunSpec
+
+    return [RunSpec(s.name, s.config.model_copy(update={"seed": seed})) for s in specs]
+
+
 def register(app: typer.Typer) -> None:
     @app.command("compare")
     def compare(
@@ -34,6 +51,8 @@ def register(app: typer.Typer) -> None:
                                      "synthetic data is generated (once, shared)."),
         version: str = typer.Option(None, "--version", help="nuScenes version, e.g. v1.0-mini."),
         seed: int = typer.Option(None, "--seed", help="Seed of data synthesis, model init, sampling."),
+        seeds: str = typer.Option(None, "--seeds", help="Several run seeds, e.g. 0,1,2: the experiment once per "
+                                  "seed (OUT/seed-K, data shared), then intervals over the seeds."),
         profile: str = typer.Option(None, "--profile", help=PROFILE_HELP),
         latency_samples: int = typer.Option(8, "--latency-samples", min=0,
                                             help="Val samples timed one at a time for latency_ms (0: skip)."),
@@ -42,6 +61,7 @@ def register(app: typer.Typer) -> None:
         from llavida_core.cli import get_registry
         from llavida_core.experiments import compare as run_compare
         from llavida_core.experiments import compare_specs, data_override, objective_stages, parse_models
+        from llavida_core.experiments_intervals import over_seeds
         from llavida_core.training.pipeline import parse_stages
 
         chosen, names = objective_stages(objectives, stages)
@@ -50,8 +70,18 @@ def register(app: typer.Typer) -> None:
         specs = compare_specs(registry, backbones=backbones, preset=preset, models=parse_models(models),
                               seed=seed, data=data_override(dataroot, version), config_file=config,
                               profile=profile)
-        run_compare(output, specs, registry, names, latency_samples=latency_samples, objectives=chosen)
-        print(f"comparison: {output / 'comparison.md'}")
+        seed_list = _seeds(seeds, seed)
+        if seed_list is None:
+            run_compare(output, specs, registry, names, latency_samples=latency_samples, objectives=chosen)
+            print(f"comparison: {output / 'comparison.md'}")
+            return
+
+        def one(out: Path, k: int):
+            return run_compare(out, _reseeded(specs, k), registry, names, latency_samples=latency_samples,
+                               objectives=chosen)
+
+        over_seeds(output, seed_list, one, kind="compare", objectives=bool(chosen))
+        print(f"comparison over seeds: {output / 'comparison_seeds.md'}")
 
     @app.command("ablate")
     def ablate(
@@ -71,6 +101,8 @@ def register(app: typer.Typer) -> None:
                                      "synthetic data is generated (once, shared)."),
         version: str = typer.Option(None, "--version", help="nuScenes version, e.g. v1.0-mini."),
         seed: int = typer.Option(None, "--seed", help="Seed of data synthesis, model init, sampling."),
+        seeds: str = typer.Option(None, "--seeds", help="Several run seeds, e.g. 0,1,2: the experiment once per "
+                                  "seed (OUT/seed-K, data shared), then intervals over the seeds."),
         profile: str = typer.Option(None, "--profile", help=PROFILE_HELP),
         latency_samples: int = typer.Option(8, "--latency-samples", min=0,
                                             help="Val samples timed one at a time for latency_ms (0: skip)."),
@@ -79,6 +111,7 @@ def register(app: typer.Typer) -> None:
         from llavida_core.cli import get_registry
         from llavida_core.experiments import ablate as run_ablate
         from llavida_core.experiments import ablate_specs, data_override, parse_ablations
+        from llavida_core.experiments_intervals import over_seeds
         from llavida_core.training.pipeline import parse_stages
 
         names = parse_stages(stages)
@@ -86,5 +119,15 @@ def register(app: typer.Typer) -> None:
         specs, full = ablate_specs(registry, backbone=backbone, ablations=parse_ablations(ablations),
                                    preset=preset, model=model, seed=seed, data=data_override(dataroot, version),
                                    config_file=config, profile=profile)
-        run_ablate(output, specs, full, registry, names, latency_samples=latency_samples)
-        print(f"ablation: {output / 'ablation.md'}")
+        seed_list = _seeds(seeds, seed)
+        if seed_list is None:
+            run_ablate(output, specs, full, registry, names, latency_samples=latency_samples)
+            print(f"ablation: {output / 'ablation.md'}")
+            return
+
+        def one(out: Path, k: int):
+            return run_ablate(out, _reseeded(specs, k), full.model_copy(update={"seed": k}), registry, names,
+                              latency_samples=latency_samples)
+
+        over_seeds(output, seed_list, one, kind="ablate")
+        print(f"ablation over seeds: {output / 'ablation_seeds.md'}")
