@@ -15,6 +15,8 @@ plugins:
       - {kind: reward, name: format}
       - {kind: reward, name: drivable}
       - {kind: reward, name: pdms}
+      - {kind: labeler, name: rule}
+      - {kind: labeler, name: model}
   llava_next:
     module: llavida_plugins.llava_next
     provides:

@@ -128,7 +128,7 @@ def tpo_sampling(lat, spec, config, name, args, device, dtype) -> dict:
     import torch
 
     from llavida_core.backbone import Encoded
-    from llavida_core.inference.engine import generate
+    from llavida_core.modelio.engine import generate
 
     model = lat.build_model(spec, config, device, dtype)
     shim = lat.Shim(model, spec)

@@ -269,7 +269,7 @@ def run_backbone(name: str, args, device, dtype) -> dict:
 
     from llavida_core.answer import COMPACT_HEADER, DIRECT_TRIGGER
     from llavida_core.backbone import Encoded
-    from llavida_core.inference.engine import PrefixCache, generate
+    from llavida_core.modelio.engine import PrefixCache, generate
     from llavida_core.prompts import PromptOptions, prompt_messages
 
     spec = backbone_spec(name)

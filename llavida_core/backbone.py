@@ -84,6 +84,24 @@ class Encoded:
     meta: dict[str, Any] = field(default_factory=dict)
 
 
+class Positions:
+    """1-D position ids (``cumsum(mask) - 1``) for the prefix-cached decoder (:mod:`llavida_core.modelio.engine`):
+    the default of :meth:`LoadedBackbone.positions`. A family with another scheme returns its own object with
+    ``prompt`` and ``step`` (Qwen2.5-VL: :class:`llavida_core.backbones.positions.RopeIndexPositions`)."""
+
+    def prompt(self, full_ids, full_mask, batch: dict):
+        """``(positions, delta)`` for whole rows; positions (B, L) (or (3, B, L) in a subclass), delta (B, 1)."""
+        import torch
+
+        pos = (full_mask.long().cumsum(-1) - 1).clamp(min=0)
+        return pos, torch.zeros(full_ids.shape[0], 1, dtype=torch.long, device=full_ids.device)
+
+    @staticmethod
+    def step(text_index, delta):
+        """Positions (B, 1) of one new token per row: its text index plus the rope delta."""
+        return (text_index.reshape(-1, 1) + delta).long()
+
+
 class LoadedBackbone(abc.ABC):
     """A model + processor pair built or loaded by a :class:`Backbone`."""
 
@@ -107,10 +125,8 @@ class LoadedBackbone(abc.ABC):
 
     def positions(self):
         """Position ids for the prefix-cached decoder (``prompt(ids, mask, batch) -> (positions, delta)``,
-        ``step(text_index, delta)``): by default 1-D (``llavida_core.inference.engine.Positions``); a family with
-        another scheme overrides this (Qwen2.5-VL: ``llavida_core.backbones.positions.RopeIndexPositions``)."""
-        from llavida_core.inference.engine import Positions
-
+        ``step(text_index, delta)``): by default 1-D (:class:`Positions`); a family with another scheme overrides
+        this (Qwen2.5-VL: ``llavida_core.backbones.positions.RopeIndexPositions``)."""
         return Positions()
 
     @abc.abstractmethod

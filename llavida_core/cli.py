@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "llavida_core.commands.predict_cmd",
     "llavida_core.commands.bench_inference_cmd",
     "llavida_core.commands.config_cmd",
+    "llavida_core.commands.labeler_cmd",
 )
 
 

@@ -162,23 +162,26 @@ def compare_specs(registry, *, backbones: str | None, preset: str | None, models
 
 def ablate_specs(registry, *, backbone: str | None, ablations: list[str], preset: str | None,
                  model: str | None, seed=None, data=None, config_file=None,
-                 profile=None) -> tuple[list[RunSpec], RunConfig]:
-    """The runs of the named ablations, and the ``full`` config (whose dataset is the shared one)."""
+                 profile=None, overrides: dict[str, dict] | None = None) -> tuple[list[RunSpec], RunConfig]:
+    """The runs of the named ablations, and the ``full`` config (whose dataset is the shared one).
+    ``overrides`` (the labeler axis, ``experiments_labelers.py``): rows of these names and ``data`` overrides
+    instead of ``ablations``."""
     from llavida_core.config import deep_merge
 
     if preset is not None and model is not None:
         raise UserError("give either --preset or --model, not both")
     if preset is not None and preset not in ("test", "tiny"):
         raise UserError(f"--preset must be test or tiny, not {preset!r}")
-    from llavida_core.training.checkpoints import backbone_of
+    from llavida_core.modelio.saved import backbone_of
 
     backbone = backbone_of(model, backbone)  # a model llavida saved names its backbone
     if backbone is None:
         raise UserError("--backbone is required")
     registry.backbone(backbone)
+    rows = overrides if overrides is not None else {a: ablation_override(a) for a in ablations}
     specs = [RunSpec(a, _resolve(backbone=backbone, preset=preset, model=model, seed=seed,
-                                 data=deep_merge(data or {}, ablation_override(a)), config_file=config_file,
-                                 profile=profile)) for a in ablations + ["full"]]
+                                 data=deep_merge(data or {}, rows.get(a, {})), config_file=config_file,
+                                 profile=profile)) for a in [*rows, "full"]]
     for s in specs:
         check_config(s.config, registry)
     return specs[:-1], specs[-1].config
@@ -193,14 +196,11 @@ def data_config(cfg: RunConfig) -> RunConfig:
 
 def build_shared_data(out: Path, cfg: RunConfig, registry) -> Path:
     """``OUT/data``: the build stage of ``llavida train`` in a run directory of its own."""
-    from types import SimpleNamespace
-
     from llavida_core.training.pipeline import Pipeline
-    from llavida_core.training.stages import run_build
+    from llavida_core.training.stages import build_stage
 
     shared = out / "data"
-    pipeline = Pipeline(shared, data_config(cfg), {"build": run_build}, distributed=())
-    pipeline.ctx.state["runtime"] = SimpleNamespace(registry=registry)  # all run_build uses of the runtime
+    pipeline = Pipeline(shared, data_config(cfg), {"build": build_stage(registry)}, distributed=())
     pipeline.run(["build"], log=log)
     return shared
 
@@ -469,9 +469,11 @@ def compare(out, specs: list[RunSpec], registry, names: list[str], *,
 
 
 def ablate(out, specs: list[RunSpec], full: RunConfig, registry, names: list[str], *,
-           latency_samples: int = DEFAULT_LATENCY_SAMPLES) -> dict:
+           latency_samples: int = DEFAULT_LATENCY_SAMPLES, labelers: bool = False, expert=None) -> dict:
     """``llavida ablate``: writes ``OUT/ablation.json``, ``ablation.md``, ``ablation.png``. ``full``: the
-    unablated config, whose dataset is the shared one (the other ablations share its synthetic root)."""
+    unablated config, whose dataset is the shared one (the other ablations share its synthetic root).
+    ``labelers``: the rows are meta-action labelers, scored against the expert labels too (``expert``: the
+    file, else the dataroot's; ``experiments_labelers.py``)."""
     from llavida_core.experiments_report import write_outputs
 
     out = Path(out)
@@ -483,6 +485,11 @@ def ablate(out, specs: list[RunSpec], full: RunConfig, registry, names: list[str
         rows[spec.name] = {"components": {c: getattr(kept, c) for c in COMPONENTS}, **rows[spec.name]}
     result = {"backbone": cfg.backbone, "ablations": rows, "baselines": _first_baselines(out, specs),
               "settings": settings(specs, names)}
+    if labelers:
+        from llavida_core.experiments_labelers import add_expert_scores
+
+        add_expert_scores(out, rows, cfg.eval.split, expert)
+        result["settings"]["labelers"] = [s.name for s in specs]
     result["intervals"] = intervals([out], [rows], "ablate")
     notes = label_side_notes(cfg, [s.name for s in specs], rows)
     for note in notes:

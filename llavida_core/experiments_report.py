@@ -112,6 +112,8 @@ def _marks(row: dict) -> list[str]:
 
 
 def ablation_markdown(result: dict, notes: list[str] = ()) -> str:
+    from llavida_core.experiments_labelers import labeler_markdown
+
     rows, base = result["ablations"], result.get("baselines", {})
     titles = [COMPONENT_TITLES[c] for c in COMPONENTS]
     head = ["Ablation", *titles, "stage", "scored", *metric_headers(), "parameters", "train (s)",
@@ -127,6 +129,7 @@ def ablation_markdown(result: dict, notes: list[str] = ()) -> str:
                 _num(_avg(r, "uniad", "collision")), _num(_avg(r, "stp3", "collision"))] for r in rows.values()]
     lines += _table([*titles, "L2 UniAD (m)", "L2 ST-P3 (m)", "Col. UniAD (%)", "Col. ST-P3 (%)"],
                     compact)
+    lines += labeler_markdown(result)  # the labeler axis (--labelers) only
     lines += [""] + [f"Note: {n}" for n in notes] + ([""] if notes else [])
     lines += [*_intervals(result, "Ablation"), "![3 s averages](ablation.png)", ""]
     return "\n".join(lines)

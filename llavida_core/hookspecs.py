@@ -41,6 +41,11 @@ def register_rewards(register):
     """Register :class:`llavida_core.reward.Reward` objects (kind ``reward``)."""
 
 
+@hookspec
+def register_labelers(register):
+    """Register :class:`llavida_core.labeler.MetaActionLabeler` objects (kind ``labeler``)."""
+
+
 # kind -> hook name; the registry walks this table, so a new kind is one line here, one in KIND_TYPES, and its
 # hookspec.
 KIND_HOOKS = {
@@ -49,6 +54,7 @@ KIND_HOOKS = {
     "tiler": "register_tilers",
     "perception": "register_perception",
     "reward": "register_rewards",
+    "labeler": "register_labelers",
 }
 
 # kind -> "module:Class" every object registered as that kind must be an instance of (imported when checked).
@@ -58,4 +64,5 @@ KIND_TYPES = {
     "tiler": "llavida_core.tiler:Tiler",
     "perception": "llavida_core.perception:PerceptionProvider",
     "reward": "llavida_core.reward:Reward",
+    "labeler": "llavida_core.labeler:MetaActionLabeler",
 }

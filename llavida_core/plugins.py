@@ -77,6 +77,12 @@ class Registry:
     def tiler(self, name: str):
         return self.get("tiler", name)
 
+    def labeler(self, name: str, options: dict | None = None):
+        """The labeler ``name`` configured with ``options``, parsed once here by its own options class (a bad
+        option, a missing model file: one-line UserError)."""
+        labeler = self.get("labeler", name)
+        return labeler.configure(labeler.parse_options(options or {}))
+
     def backbone_options(self, backbone, options: dict | None = None):
         """A backbone's load options (``backbone_options`` of a run config) with the tiler and the chat template
         looked up here by name, so that those registered by any plugin can be chosen (UserError naming what is

@@ -32,11 +32,12 @@ from llavida_core.answer import (
     parse_answer,
 )
 from llavida_core.backbone import Backbone, Encoded, LoadedBackbone
+from llavida_core.prompts import CAMERA_ORDER
 
 IMAGE_SIZES = ((56, 84), (84, 112), (112, 56), (56, 56), (84, 84), (112, 112))  # (height, width), tiny on purpose
 TRAJECTORY = [(0.05, 2.10), (0.12, 4.31), (0.20, 6.58), (0.31, 8.92), (0.45, 11.30), (0.62, 13.75)]
 ACTIONS = [("STRAIGHT", "MAINTAIN"), ("STRAIGHT", "ACCELERATE"), ("VEER_LEFT", "DECELERATE")]
-VIEWS = ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
+VIEWS = CAMERA_ORDER  # the dataset's camera order
 
 
 # ---------------------------------------------------------------- sample data
@@ -64,10 +65,6 @@ def sample(n_images: int, *, direct: bool = False, seed: int = 0):
 
 def _image_token(loaded: LoadedBackbone) -> str:
     return loaded.image_token or getattr(loaded.processor, "image_token", None)
-
-
-def _processor_kwargs(loaded: LoadedBackbone) -> dict:
-    return loaded.processor_kwargs()
 
 
 def _image_token_id(loaded: LoadedBackbone) -> int:
@@ -181,7 +178,7 @@ def _encode_with(processor, loaded: LoadedBackbone, msgs, imgs, ans):
     from llavida_core.backbones.encoding import encode_conversation
 
     return encode_conversation(processor, msgs, imgs, ans, image_token=_image_token(loaded),
-                               processor_kwargs=_processor_kwargs(loaded))
+                               processor_kwargs=loaded.processor_kwargs())
 
 
 def check_processor_roundtrip(backbone: Backbone, loaded: LoadedBackbone, tmp: Path) -> None:
@@ -320,7 +317,7 @@ def check_prefix_stable(backbone: Backbone, loaded: LoadedBackbone) -> None:
     for n, direct in ((1, False), (6, True)):
         msgs, imgs, ans = sample(n, direct=direct)
         check_prefix_stable(loaded.processor, msgs, imgs, ans, loaded.encode(msgs, imgs, ans),
-                            processor_kwargs=_processor_kwargs(loaded))
+                            processor_kwargs=loaded.processor_kwargs())
     # A trailing assistant message is the same as passing the answer.
     msgs, imgs, ans = sample(1)
     a = loaded.encode(msgs + [{"role": "assistant", "content": [{"type": "text", "text": ans}]}], imgs)

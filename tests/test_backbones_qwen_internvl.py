@@ -5,7 +5,7 @@ import pytest
 import torch
 from PIL import Image
 
-from llavida_core.backbones.encoding import check_prefix_stable
+from llavida_core.backbones.encoding import check_prefix_stable, render
 from llavida_core.errors import UserError
 from llavida_core.plugins import load_registry
 
@@ -64,7 +64,7 @@ def test_presets_sizes_and_generation(reg, name):
     assert 200_000 < n_test < 500_000 and 1_000_000 < n_tiny < 10_000_000, (n_test, n_tiny)
     assert len(tiny.tokenizer) > len(test.tokenizer)
     images = [Image.fromarray(np.full((56, 84, 3), 128, np.uint8))]
-    from llavida_core.inference.sampling import greedy_answers
+    from llavida_core.modelio.generation import greedy_answers
 
     texts = greedy_answers(test, [test.encode(_msgs(), images)], 5)
     assert len(texts) == 1 and isinstance(texts[0], str)
@@ -92,7 +92,7 @@ def test_real_special_tokens_and_chat_format(reg, name, specials, tmp_path):
             ("<img>", "</img>", "<IMG_CONTEXT>", "<video>")
     else:
         assert tok.image_token == "<|image_pad|>" and loaded.processor.image_token == "<|image_pad|>"
-    prompt = loaded.render(_msgs(2), add_generation_prompt=True)
+    prompt = render(loaded.processor, _msgs(2), add_generation_prompt=True)
     assert prompt.endswith("<|im_start|>assistant\n") and prompt.startswith("<|im_start|>")
     if name == "qwen25vl":
         assert prompt.startswith("<|im_start|>system\nYou are a helpful assistant.<|im_end|>\n")

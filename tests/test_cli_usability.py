@@ -27,8 +27,8 @@ def demo_like(tmp_path_factory):
         from llavida_core.data.dataset import load_dataset
         from llavida_core.data.options import BuildOptions
         from llavida_core.data.synth import synthesize
+        from llavida_core.modelio.saved import save_model
         from llavida_core.plugins import load_registry
-        from llavida_core.training.checkpoints import save_model
 
         tmp = tmp_path_factory.mktemp("usability")
         synthesize(tmp / "nus", scenes=2, seed=0, image_size=(64, 36), render_cameras=("CAM_FRONT",))
@@ -68,7 +68,7 @@ def test_predict_reads_backbone_and_mode_from_the_model(demo_like, tmp_path, cap
 def test_limit_spread_picks_what_the_eval_stage_picks(demo_like):
     from llavida_core.data.dataset import load_dataset
     from llavida_core.inference.predict import select_samples
-    from llavida_core.training.data import pick
+    from llavida_core.modelio.samples import pick
 
     samples = select_samples(load_dataset(demo_like[0]), "val", None)
     n = len(samples)
@@ -124,8 +124,8 @@ def test_parse_warning_names_the_likely_cause(tmp_path):
 def test_train_reads_the_backbone_of_a_saved_model(demo_like):
     from llavida_core.config import resolve
     from llavida_core.errors import UserError
+    from llavida_core.modelio.saved import backbone_of
     from llavida_core.plugins import load_registry
-    from llavida_core.training.checkpoints import backbone_of
     from llavida_core.training.stages import check_run
 
     model = demo_like[1]

@@ -391,8 +391,8 @@ def test_compact_answers_and_cm_step_history_from_the_cli(synth_root, tmp_path):
 
 
 def test_system_layout_from_the_cli_keeps_the_constant_text_ahead_of_the_images(synth_root, tmp_path):  # noqa: F811
+    from llavida_core.modelio.samples import load_samples
     from llavida_core.plugins import load_registry
-    from llavida_core.training.data import load_samples
 
     opts = tmp_path / "options.yaml"
     opts.write_text("prompt:\n  layout: system\n  views: front\n")

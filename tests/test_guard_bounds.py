@@ -105,6 +105,8 @@ def _schemas():
         options = getattr(registry.perception(name), "options", None)
         if isinstance(options, BaseModel):
             out[f"perception {name} options"] = type(options)
+    for name in registry.names("labeler"):
+        out[f"labeler {name} options"] = registry.get("labeler", name).options
     return out
 
 
@@ -120,7 +122,7 @@ def test_the_walk_sees_the_fields_it_must():
                      ("RunConfig", "data.options.openai.timeout_s"),
                      ("RunConfig", "eval.max_new_tokens"), ("RunConfig", "grpo.group_size"), ("Tiler", "grid.0"),
                      ("backbone qwen25vl options", "min_pixels"), ("backbone qwen2vl_fourth options", "view_pixels"),
-                     ("perception bevformer options", "gates_m.car")]:
+                     ("perception bevformer options", "gates_m.car"), ("labeler rule options", "turn_min_deg")]:
         assert expected in seen, expected
     assert len(LEAVES) > 90
 
@@ -144,7 +146,8 @@ def test_the_shipped_configs_and_every_backbones_defaults_pass():
     assert resolve(file=ROOT / "configs" / "demo.yaml") == resolve(profile="demo") and demo["profile"] == "demo"
     assert export_profile("demo") == (ROOT / "configs" / "demo.yaml").read_text()
     for label, model in _schemas().items():
-        model.model_validate({"name": "x"} if label == "Tiler" else {})
+        required = {"Tiler": {"name": "x"}, "labeler model options": {"path": "x"}}
+        model.model_validate(required.get(label, {}))
 
 
 # ---------------------------------------------------------------- refused with the config, before any write

@@ -177,6 +177,11 @@ def test_a_third_party_provider_planting_markup_fails_the_build(synth_root, tmp_
         def perception(self, name):
             return Evil()
 
+        def labeler(self, name, options=None):
+            from llavida_core.data.labelers import RuleLabeler
+
+            return RuleLabeler().configure(RuleLabeler().parse_options(options))
+
     with pytest.raises(UserError, match=r"perception 'evil': sample \w+ object 't1' cls holds answer markup"):
         build_dataset(synth_root, VERSION, tmp_path / "DS", split="val", progress=False, registry=Registry())
 
@@ -356,7 +361,7 @@ def test_a_decompression_bomb_stops_build_dataset_with_one_line(capsys, root, tm
 def test_a_truncated_jpeg_is_one_line_when_it_is_used(root):
     """The build's check reads headers only; the full decode (training, predict) names the file."""
     from llavida_core.data.nuscenes_reader import NuScenesReader
-    from llavida_core.training.data import load_images
+    from llavida_core.modelio.samples import load_images
 
     path = root / _camera_file(root)
     path.write_bytes(path.read_bytes()[:-3000])
@@ -369,7 +374,7 @@ def test_a_truncated_jpeg_is_one_line_when_it_is_used(root):
 def test_good_images_load_exactly_as_before(root, tmp_path):
     from PIL import Image
 
-    from llavida_core.training.data import load_images
+    from llavida_core.modelio.samples import load_images
 
     paths = [root / _camera_file(root)]
     for mode, value in (("L", 90), ("RGBA", (10, 20, 30, 40))):
@@ -385,7 +390,7 @@ def test_good_images_load_exactly_as_before(root, tmp_path):
 def test_a_tampered_dataset_cannot_point_images_outside_the_dataroot(built_ds, tmp_path, path):  # noqa: F811
     from llavida_core.data.dataset import load_dataset
     from llavida_core.data.export import export_llava
-    from llavida_core.training.data import load_samples
+    from llavida_core.modelio.samples import load_samples
 
     ds = tmp_path / "DS"
     shutil.copytree(built_ds, ds)

@@ -333,7 +333,7 @@ def test_json_output_never_holds_nan(tmp_path, capsys):
 
 
 def test_a_stage_model_folder_planted_as_a_symlink_is_refused_and_its_target_kept(tmp_path):
-    from llavida_core.training.checkpoints import save_model
+    from llavida_core.modelio.saved import save_model
 
     target = tmp_path / "users_folder"
     target.mkdir()

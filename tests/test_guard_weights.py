@@ -16,8 +16,8 @@ from llavida_core import testing
 from llavida_core.cli import main
 from llavida_core.data.options import BuildOptions
 from llavida_core.errors import UserError
+from llavida_core.modelio.saved import check_digests, save_model
 from llavida_core.plugins import load_registry
-from llavida_core.training.checkpoints import check_digests, save_model
 
 BACKBONES = ("qwen25vl", "internvl", "llava_next")
 
@@ -186,7 +186,9 @@ def test_a_divergence_on_the_last_step_stops_the_stage(tmp_path):
 
 @pytest.mark.parametrize("lora", [False, True], ids=["full", "lora"])
 def test_resume_after_a_kill_just_after_the_last_checkpoint_takes_no_phantom_step(tmp_path, lora):
-    from llavida_core.training.trl_seam import StopAfterSteps, train
+    from training_fixtures import StopAfterSteps
+
+    from llavida_core.training.trl_seam import train
 
     whole = _tiny_trainer(tmp_path / "whole", max_steps=4, save_steps=2, lora=lora)
     train(whole, tmp_path / "whole")
@@ -326,7 +328,7 @@ def test_a_safetensors_header_nested_deeply_is_one_line(saved, tmp_path, capsys)
 
 
 def test_a_hostile_training_record_is_one_line(saved, tmp_path):
-    from llavida_core.training.checkpoints import check_options
+    from llavida_core.modelio.saved import check_options
 
     model = _copy(saved, tmp_path)
     (model / "llavida_training.json").write_text(json.dumps({"data_options": ["layout"]}))

@@ -8,7 +8,7 @@ from inference_fixtures import BACKBONES, CONSTANT, PER_SAMPLE, _image, loaded_a
 
 @pytest.mark.parametrize("name", BACKBONES)
 def test_cached_logits_match_full_forward_fp32(name):
-    from llavida_core.inference.engine import PrefixCache, image_token_id, prefill
+    from llavida_core.modelio.engine import PrefixCache, image_token_id, prefill
 
     loaded, items = loaded_and_items(name)
     cache = PrefixCache(loaded)
@@ -25,7 +25,7 @@ def test_cached_logits_match_full_forward_fp32(name):
 @pytest.mark.parametrize("name", ("qwen25vl", "internvl"))
 def test_schema_first_prefix_covers_the_constant_text(name):
     """With the constant text first, the cached prefix reaches the first image (Qwen: its vision_start)."""
-    from llavida_core.inference.engine import PrefixCache, prefill
+    from llavida_core.modelio.engine import PrefixCache, prefill
 
     loaded, items = loaded_and_items(name)
     state = prefill(loaded, [items[0]], prefix_cache=PrefixCache(loaded))
@@ -37,7 +37,7 @@ def test_schema_first_prefix_covers_the_constant_text(name):
 def test_system_layout_prefix_covers_the_constant_text_on_every_template(name):
     """The constant text as a system turn is cached with every template, LLaVA-NeXT's (images before a turn's
     text, so schema_first caches only the template's header there) included; logits as without the cache."""
-    from llavida_core.inference.engine import PrefixCache, prefill
+    from llavida_core.modelio.engine import PrefixCache, prefill
 
     loaded, items = loaded_and_items(name)
     n_const = len(loaded.tokenizer(CONSTANT, add_special_tokens=False)["input_ids"])
@@ -57,7 +57,7 @@ def test_system_layout_prefix_covers_the_constant_text_on_every_template(name):
 def test_batched_prefill_with_middle_padding_matches_each_alone():
     """Two prompts of different length in one batch: pads between prefix and suffix, positions (Qwen's 3-D
     rope included) as each row alone."""
-    from llavida_core.inference.engine import PrefixCache, prefill
+    from llavida_core.modelio.engine import PrefixCache, prefill
 
     loaded, items = loaded_and_items("qwen25vl")
     lengths = {int(it.inputs["input_ids"].shape[1]) for it in items}
@@ -72,7 +72,7 @@ def test_batched_prefill_with_middle_padding_matches_each_alone():
 def test_greedy_identical_to_generate_float64(name):
     import torch
 
-    from llavida_core.inference.engine import PrefixCache, generate
+    from llavida_core.modelio.engine import PrefixCache, generate
 
     loaded, items = loaded_and_items(name, "float64")
     try:
@@ -93,7 +93,7 @@ def test_greedy_identical_to_generate_float64(name):
 
 
 def test_min_new_tokens_forces_length():
-    from llavida_core.inference.engine import generate, stop_token_ids
+    from llavida_core.modelio.engine import generate, stop_token_ids
 
     loaded, items = loaded_and_items("qwen25vl")
     stop = stop_token_ids(loaded)

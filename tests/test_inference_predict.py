@@ -149,7 +149,7 @@ def test_every_prompt_option_a_model_saw_must_match(tmp_path, key, trained, data
     from llavida_core.data.options import MATCHED, BuildOptions
     from llavida_core.errors import UserError
     from llavida_core.io import write_json
-    from llavida_core.training.checkpoints import check_options
+    from llavida_core.modelio.saved import check_options
 
     assert key in MATCHED
     saw = BuildOptions(prompt={key: trained}, direct_ratio=1.0)

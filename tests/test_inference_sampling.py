@@ -8,8 +8,8 @@ import torch
 from inference_fixtures import loaded_and_items
 
 from llavida_core.backbones.encoding import model_inputs
-from llavida_core.inference.engine import pad_token_id, stop_token_ids
-from llavida_core.inference.sampling import batches
+from llavida_core.modelio.engine import pad_token_id, stop_token_ids
+from llavida_core.modelio.generation import batches
 
 
 def _generate(loaded, items, n: int, **kwargs) -> list[str]:
@@ -46,7 +46,7 @@ def qwen64():
 
 @pytest.mark.parametrize("batch_size,temperature,top_p", [(1, 1.0, 1.0), (2, 0.7, 0.9)])
 def test_same_samples_as_generate_float64(qwen64, batch_size, temperature, top_p):
-    from llavida_core.inference import sampling as fast
+    from llavida_core.modelio import generation as fast
 
     loaded, items = qwen64
     args = (loaded, items, 4, temperature, 10, 3)
@@ -62,7 +62,7 @@ def test_same_samples_as_generate_float64(qwen64, batch_size, temperature, top_p
 
 def test_greedy_answers_are_generates(qwen64):
     """What eval and SFT checkpoint selection decode (with the prefix cache, as they run) is generate's greedy."""
-    from llavida_core.inference import sampling as fast
+    from llavida_core.modelio import generation as fast
 
     loaded, items = qwen64
     want = reference_greedy(loaded, items, 8, batch_size=2)
@@ -72,7 +72,7 @@ def test_greedy_answers_are_generates(qwen64):
 
 def test_shards_of_the_batches_merge_into_the_one_process_samples(qwen64):
     """pairs sampling over N processes: each takes every N-th batch (with its one-process seed)."""
-    from llavida_core.inference import sampling as fast
+    from llavida_core.modelio import generation as fast
 
     loaded, items = qwen64
     whole = fast.sample_answers(loaded, items, 3, 1.0, 8, 5, batch_size=1)
@@ -88,7 +88,7 @@ def test_a_lora_wrapped_qwen_keeps_its_3d_positions(tmp_path):
     (they silently fell back to 1-D before), so a zero-initialised adapter answers exactly as the bare model."""
     from peft import LoraConfig, get_peft_model
 
-    from llavida_core.inference import sampling as fast
+    from llavida_core.modelio import generation as fast
     from llavida_core.plugins import load_registry
 
     qwen = load_registry().backbone("qwen25vl")

@@ -182,7 +182,7 @@ def test_six_view_train_step_and_generation(loaded):
     out.loss.backward()
     assert torch.isfinite(out.loss) and lb.model.model.image_newline.grad.abs().sum() > 0
     lb.model.eval()
-    from llavida_core.inference.sampling import greedy_answers
+    from llavida_core.modelio.generation import greedy_answers
 
     texts = greedy_answers(lb, [lb.encode(msgs, images)], 5)
     assert len(texts) == 1 and isinstance(texts[0], str)

@@ -13,8 +13,8 @@ import torch
 from llavida_core.cli import main
 from llavida_core.data.options import BuildOptions
 from llavida_core.errors import UserError
+from llavida_core.modelio.saved import save_model
 from llavida_core.plugins import load_registry
-from llavida_core.training.checkpoints import save_model
 
 BACKBONES = ("qwen25vl", "internvl", "llava_next")
 
@@ -222,7 +222,7 @@ def test_qlora_prepares_adapters_on_the_base(saved):
 
 
 def test_a_saved_model_whose_weights_changed_is_refused(saved, tmp_path):
-    from llavida_core.training.checkpoints import check_digests, training_options
+    from llavida_core.modelio.saved import check_digests, training_options
 
     model = tmp_path / "model"
     shutil.copytree(saved["qwen25vl"], model)

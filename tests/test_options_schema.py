@@ -56,7 +56,7 @@ def test_a_version_1_dataset_loads_with_the_options_of_todays_build(rebuilt, tmp
 
 def test_a_version_1_checkpoint_record_is_checked_against_todays_options(rebuilt, tmp_path):
     from llavida_core.data.dataset import load_dataset
-    from llavida_core.training.checkpoints import check_options
+    from llavida_core.modelio.saved import check_options
 
     shutil.copy(V1 / "llavida_training.json", tmp_path / "llavida_training.json")
     options = load_dataset(rebuilt / "DS").options

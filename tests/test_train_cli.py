@@ -124,8 +124,9 @@ def test_rerun_skips_every_complete_stage(run_dir, capsys):
 def test_killed_sft_resumes_from_its_checkpoint_and_matches(run_dir, tmp_path, capsys, cut_short):
     """Killed after checkpoint-2; or killed while checkpoint-4 was written (its trainer_state.json cut short),
     which is skipped with a note. Either way the rerun resumes from checkpoint-2 and matches."""
+    from training_fixtures import StopAfterSteps
+
     from llavida_core.training.stages import run_recipe as run
-    from llavida_core.training.trl_seam import StopAfterSteps
 
     dest = _copy_built(run_dir, tmp_path / "run")
     cfg = resolve(overrides={"backbone": "qwen25vl", "preset": "test"})
@@ -186,7 +187,7 @@ def _hand_made_pairs(dest: Path, n: int = 4) -> None:
 
     from llavida_core.answer import format_answer, parse_answer
     from llavida_core.data.dataset import load_dataset
-    from llavida_core.training.data import load_samples
+    from llavida_core.modelio.samples import load_samples
     from llavida_core.training.pairs import write_pairs
 
     rows = []
@@ -210,7 +211,7 @@ def test_tpo_trains_on_pairs_with_vision_frozen(run_dir, tmp_path):
     _hand_made_pairs(dest)
     cfg = resolve(overrides={"backbone": "qwen25vl", "preset": "test"})
     pipe = Pipeline(dest, cfg, {})
-    pipe.ctx.state["runtime"] = Runtime(pipe.ctx, load_registry())
+    pipe.ctx.runtime = Runtime(pipe.ctx, load_registry())
     pipe.ctx.work = dest / ".partial" / "tpo"
     pipe.ctx.work.mkdir(parents=True)
     (dest / "pairs" / "COMPLETE").write_text("{}")
@@ -327,9 +328,10 @@ def test_report_to_tensorboard_logs_the_loss_parts_and_tpo_margins(run_dir, tmp_
 def test_tpo_killed_while_writing_a_checkpoint_resumes_and_matches(run_dir, tmp_path, capsys):
     """TPO (hand-made pairs) killed after checkpoint-2 was written, its trainer_state.json cut short as by a
     kill mid-save: the rerun skips it, resumes from checkpoint-1 and ends with the uninterrupted weights."""
+    from training_fixtures import StopAfterSteps
+
     from llavida_core.training.pipeline import config_digest
     from llavida_core.training.stages import run_recipe
-    from llavida_core.training.trl_seam import StopAfterSteps
 
     cfg = resolve(overrides={"backbone": "qwen25vl", "preset": "test"})
     dests = []

@@ -99,7 +99,7 @@ def test_rewards_config_composes_registered_plugins_and_refuses_bad_terms():
 def test_tpo_pairs_rank_by_the_composed_reward():
     """Two answers equally far from the GT; the one whose box hits an obstacle becomes y- once the collision
     term is in the reward (with l2 alone they tie and the prompt gives no pair)."""
-    from llavida_core.training.data import Sample
+    from llavida_core.modelio.samples import Sample
     from llavida_core.training.pairs import build_pair, score_samples
 
     maps = occupancy({4: [(120, 100)]}, "uniad")
@@ -260,8 +260,9 @@ def test_grpo_stage_trains_and_the_eval_scores_it(sft_run, tmp_path):
 def test_grpo_killed_mid_stage_resumes_and_matches(sft_run, tmp_path, capsys):
     """Killed after checkpoint-2 was written, its trainer_state.json cut short as by a kill mid-save: the rerun
     skips it, resumes from checkpoint-1 and ends with the weights of the uninterrupted run."""
+    from training_fixtures import StopAfterSteps
+
     from llavida_core.training.stages import run_recipe
-    from llavida_core.training.trl_seam import StopAfterSteps
 
     registry = load_registry(extra_plugins=[(brevity_reward, "brevity")])
     cfg = _brevity_cfg()

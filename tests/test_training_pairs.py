@@ -7,8 +7,8 @@ import pytest
 
 from llavida_core.answer import format_answer
 from llavida_core.errors import UserError
+from llavida_core.modelio.samples import Sample
 from llavida_core.reward import ComposedReward, L2Reward, Target
-from llavida_core.training.data import Sample
 from llavida_core.training.pairs import (
     PAIR_FIELDS,
     build_pair,

@@ -155,7 +155,7 @@ def test_module_part_prefers_the_longest_prefix():
 def test_last_checkpoint_skips_checkpoints_a_kill_cut_short(tmp_path, capsys):
     import json
 
-    from llavida_core.training.trl_seam import checkpoint_problem, last_checkpoint
+    from llavida_core.modelio.saved import checkpoint_problem, last_checkpoint
 
     def make(step, **skip):
         d = tmp_path / f"checkpoint-{step}"

@@ -37,10 +37,10 @@ from llavida_core.backbones.loading import (
 from llavida_core.backbones.pooling import resolve_tiler
 from llavida_core.errors import UserError
 from llavida_core.io import read_json, write_json
+from llavida_core.prompts import CAMERA_ORDER
 from llavida_core.template import ChatTemplate
 
 NUSCENES_IMAGE_HW = (900, 1600)  # nuScenes camera images, height x width
-SIX_VIEWS = ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
 
 
 class HFLoadedBackbone(LoadedBackbone):
@@ -66,9 +66,6 @@ class HFLoadedBackbone(LoadedBackbone):
 
     def collate(self, items: list[Encoded], *, padding_side: str = "right") -> dict[str, Any]:
         return encoding.collate(items, pad_token_id=self.pad_token_id, padding_side=padding_side)
-
-    def render(self, messages: list[dict], *, add_generation_prompt: bool) -> str:
-        return encoding.render(self.processor, messages, add_generation_prompt=add_generation_prompt)
 
     def save(self, directory, *, dtype: str | None = None) -> None:
         """``save_pretrained`` of model and processor; ``dtype`` casts the saved weights (the model is not
@@ -100,7 +97,6 @@ class HFBackbone(Backbone):
     chat_template: ClassVar[ChatTemplate]
     image_token: ClassVar[str]  # the placeholder the chat template writes per image
     loaded_class: ClassVar[type[HFLoadedBackbone]] = HFLoadedBackbone
-    tiler: ClassVar[str] = "anyres_2x2_pool2"  # default tiler (the paper's)
     preset_sizes: ClassVar[dict[str, dict]] = {}
     # For benchmarks of real-size models without their tokenizer files (bench/gpu_latency.py): the real
     # vocabulary's family (``llama3`` / ``qwen``), and whether the forward reads ``mm_token_type_ids``.
@@ -320,7 +316,7 @@ class HFBackbone(Backbone):
                 "(0.00, -6.08), (0.01, -4.05), (0.00, -2.03)], mission goal FORWARD",
             perception="car at (3.52, 12.40) moving (0.00, 4.10) m/s, pedestrian at (-6.20, 8.75) moving "
                        "(0.80, 0.00) m/s")
-        content = [{"type": "image"} for _ in SIX_VIEWS] + [{"type": "text", "text": text}]
+        content = [{"type": "image"} for _ in CAMERA_ORDER] + [{"type": "text", "text": text}]
         rendered = self.chat_template.render([{"role": "user", "content": content}], add_generation_prompt=True)
         n = len(tokenizer(rendered, add_special_tokens=False)["input_ids"]) - rendered.count(self.image_token)
         return n, ("appendix-B prompt with an example ego state and two objects, six image placeholders, "

@@ -1,13 +1,13 @@
 """Position schemes for the prefix-cached decoder (``LoadedBackbone.positions()``): building blocks for plugins.
 
-The engine's default is 1-D (:class:`llavida_core.inference.engine.Positions`). The Qwen2-VL family's 3-D mrope
+The engine's default is 1-D (:class:`llavida_core.backbone.Positions`). The Qwen2-VL family's 3-D mrope
 is here, for any plugin whose model has the public ``model.get_rope_index`` (Qwen2.5-VL uses it; a Qwen2-VL or
 Qwen3-VL plugin would return it from its own ``positions()`` without a change to the core).
 """
 
 from __future__ import annotations
 
-from llavida_core.inference.engine import Positions
+from llavida_core.backbone import Positions
 
 
 class RopeIndexPositions(Positions):

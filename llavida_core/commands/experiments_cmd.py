@@ -106,28 +106,37 @@ def register(app: typer.Typer) -> None:
         profile: str = typer.Option(None, "--profile", help=PROFILE_HELP),
         latency_samples: int = typer.Option(8, "--latency-samples", min=0,
                                             help="Val samples timed one at a time for latency_ms (0: skip)."),
+        labelers: str = typer.Option(None, "--labelers", help="Rows by meta-action labeler instead of "
+                                     "--ablations, e.g. rule,model (paper Table 7)."),
+        labeler_model: Path = typer.Option(None, "--labeler-model", help="The model labeler's folder "  # noqa: B008
+                                           "(`llavida labeler train --output`)."),
+        expert: Path = typer.Option(None, "--expert", help="Expert labels to score the labeler rows "  # noqa: B008
+                                    "against (default: the dataroot's expert_meta_actions.jsonl)."),
     ):
         """Re-train without each NuScenes-TP component (ego, objects, motion, reasoning, meta-action)."""
         from llavida_core.cli import get_registry
         from llavida_core.experiments import ablate as run_ablate
         from llavida_core.experiments import ablate_specs, data_override, parse_ablations
         from llavida_core.experiments_intervals import over_seeds
+        from llavida_core.experiments_labelers import labeler_axis
         from llavida_core.training.pipeline import parse_stages
 
         names = parse_stages(stages)
         registry = get_registry(ctx)
+        overrides = labeler_axis(registry, labelers, labeler_model, ablations, expert)
         specs, full = ablate_specs(registry, backbone=backbone, ablations=parse_ablations(ablations),
                                    preset=preset, model=model, seed=seed, data=data_override(dataroot, version),
-                                   config_file=config, profile=profile)
+                                   config_file=config, profile=profile, overrides=overrides)
+        axis = {"labelers": overrides is not None, "expert": expert}
         seed_list = _seeds(seeds, seed)
         if seed_list is None:
-            run_ablate(output, specs, full, registry, names, latency_samples=latency_samples)
+            run_ablate(output, specs, full, registry, names, latency_samples=latency_samples, **axis)
             print(f"ablation: {output / 'ablation.md'}")
             return
 
         def one(out: Path, k: int):
             return run_ablate(out, _reseeded(specs, k), full.model_copy(update={"seed": k}), registry, names,
-                              latency_samples=latency_samples)
+                              latency_samples=latency_samples, **axis)
 
         over_seeds(output, seed_list, one, kind="ablate")
         print(f"ablation over seeds: {output / 'ablation_seeds.md'}")

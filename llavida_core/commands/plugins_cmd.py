@@ -33,7 +33,7 @@ def register(app: typer.Typer) -> None:
 
     @plugins.command("list")
     def list_(ctx: typer.Context, as_json: bool = typer.Option(False, "--json", help="Machine-readable.")):
-        """List registered backbones, templates, tilers, perception providers and rewards."""
+        """List registered backbones, templates, tilers, perception providers, rewards and labelers."""
         rows = listing(get_registry(ctx))
         if as_json:
             typer.echo(json.dumps(rows, indent=2))

@@ -34,7 +34,7 @@ def load_backbone(registry, backbone: str | None, preset: str | None, model: str
     import torch
 
     from llavida_core.console import quiet_libraries
-    from llavida_core.training.checkpoints import backbone_of
+    from llavida_core.modelio.saved import backbone_of
 
     if (preset is None) == (model is None):
         raise UserError("give exactly one of --preset or --model")
@@ -104,8 +104,8 @@ def predict_command(
         trained_with,
     )
     from llavida_core.io import write_jsonl
+    from llavida_core.modelio.samples import pick
     from llavida_core.paths import check_output_file, dataset_inputs
-    from llavida_core.training.data import pick
 
     if dataset is None:
         raise UserError("--dataset is required")

@@ -22,11 +22,11 @@ from llavida_core.answer import parse_answer
 from llavida_core.data import map_expansion
 from llavida_core.data import occupancy as occ
 from llavida_core.data.ego import CanPoses, check_state, ego_future, ego_history, mission_goal
-from llavida_core.data.meta_actions import meta_actions
+from llavida_core.data.labelers import build_labeler, label_scene, labeler_summary, scene_kinematics
 from llavida_core.data.npz import save_arrays, write_npz
 from llavida_core.data.nuscenes_reader import CAMERAS, NuScenesReader, SceneData
 from llavida_core.data.objects import object_record, occupancy_boxes, rounded
-from llavida_core.data.options import BuildOptions
+from llavida_core.data.options import BuildOptions, LabelerSpec
 from llavida_core.data.reasoning import (
     Annotator,
     AnnotatorInput,
@@ -35,7 +35,6 @@ from llavida_core.data.reasoning import (
     TemplateAnnotator,
 )
 from llavida_core.errors import UserError
-from llavida_core.geometry import yaw_from_quat
 from llavida_core.guard import answer_markup
 from llavida_core.io import read_json, write_json, write_jsonl
 from llavida_core.paths import is_atomic_leftover
@@ -130,11 +129,18 @@ def _source_digest(options: BuildOptions) -> str | None:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _fingerprint(dataroot: Path, version: str, split: str, options: BuildOptions) -> str:
-    blob = json.dumps({"schema": SCHEMA_VERSION, "dataroot": str(dataroot), "version": version, "split": split,
-                       "options": options.model_dump(mode="json"), "perception": _source_digest(options)},
-                      sort_keys=True)
-    return hashlib.sha256(blob.encode()).hexdigest()
+def _fingerprint(dataroot: Path, version: str, split: str, options: BuildOptions, labeler) -> str:
+    """The build's inputs. The default labeler (rule; its options are ``thresholds``) adds nothing, so builds
+    made before labelers were plugins keep their fingerprint; any other adds what it describes (a model's
+    weight digest: retrained weights rebuild the scenes)."""
+    dumped = options.model_dump(mode="json")
+    fields = {"schema": SCHEMA_VERSION, "dataroot": str(dataroot), "version": version, "split": split,
+              "options": dumped, "perception": _source_digest(options)}
+    if options.labeler == LabelerSpec():
+        dumped.pop("labeler")
+    else:
+        fields["labeler"] = labeler.describe()
+    return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
 
 def _state_file(output: Path) -> Path:
@@ -152,8 +158,10 @@ def _check_foreign(output: Path) -> None:
                             f"(--overwrite replaces only a build); choose an empty --output")
 
 
-def _prepare_output(output: Path, fingerprint: str, overwrite: bool, scenes: dict[str, list[str]]) -> None:
-    """Record the build's inputs and the scenes whose files it will write (what ``--overwrite`` may remove)."""
+def _prepare_output(output: Path, fingerprint: str, overwrite: bool, scenes: dict[str, list[str]],
+                    labeler: dict) -> None:
+    """Record the build's inputs and the scenes whose files it will write (what ``--overwrite`` may remove);
+    ``labeler``: what the labeler describes (a build by another labeler is named as such: labels never mix)."""
     state = _state_file(output)
     if state.is_file():
         old = read_json(state, "build state")
@@ -161,10 +169,12 @@ def _prepare_output(output: Path, fingerprint: str, overwrite: bool, scenes: dic
             raise UserError(f"{state}: not a build state")
         if old.get("fingerprint") != fingerprint:
             if not overwrite:
-                raise UserError(f"{output} holds a build with other inputs or options; pass --overwrite "
-                                f"(or choose another --output)")
+                theirs, ours = labeler_summary(old.get("labeler")), labeler_summary(labeler)
+                what = (f"meta-actions of labeler {theirs} (this build: labeler {ours})" if theirs != ours
+                        else "other inputs or options")
+                raise UserError(f"{output} holds a build with {what}; pass --overwrite (or choose another --output)")
             _remove_build(output, old)
-    write_json(state, {"fingerprint": fingerprint, "scenes": scenes})
+    write_json(state, {"fingerprint": fingerprint, "scenes": scenes, "labeler": labeler})
 
 
 def _remove_build(output: Path, state: dict) -> None:
@@ -194,12 +204,12 @@ def _remove_build(output: Path, state: dict) -> None:
 
 # ---------------------------------------------------------------- one scene
 def _scene_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions, provider, annotator: Annotator,
-                   timer: _Timer) -> tuple[list[dict], dict[str, np.ndarray], SplitStats]:
+                   timer: _Timer, labeler) -> tuple[list[dict], dict[str, np.ndarray], SplitStats]:
     """One scene's records (ego state, meta-actions, key objects), its GT arrays (trajectories, occupancy)
     and the conversations, timed by phase."""
     t0 = time.perf_counter()
     stats = SplitStats(keyframes=len(sd.keyframes))
-    records, kept = _extract_records(sd, reader, options, provider, stats)
+    records, kept = _extract_records(sd, reader, options, provider, stats, labeler)
     t0 = timer.add("extraction", t0)
     gt = _scene_gt(sd, records, kept)
     t0 = timer.add("occupancy", t0)
@@ -214,18 +224,14 @@ def _scene_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions,
 
 
 def _extract_records(sd: SceneData, reader: NuScenesReader, options: BuildOptions, provider,
-                     stats: SplitStats) -> tuple[list[dict], list[int]]:
+                     stats: SplitStats, labeler) -> tuple[list[dict], list[int]]:
     """The records of the kept keyframes (without reasoning and conversation) and their keyframe indices."""
     ctx = PerceptionContext(sd, reader, options)
     kfs = sd.keyframes
-    n_kf = len(kfs)
     l2g = sd.lidar2global
-    t_kf = np.array([k.timestamp for k in kfs], dtype=np.float64) * 1e-6
-    yaw_kf = yaw_from_quat(np.array([k.ego_pose["rotation"] for k in kfs], dtype=np.float64))
-    pos_kf = np.array([k.ego_pose["translation"][:2] for k in kfs], dtype=np.float64)
-    speed_kf = np.array([sd.poses.speed(t) for t in t_kf])
-    for kf, v in zip(kfs, speed_kf):  # the meta-actions' speeds come from the poses, whatever the state's source
-        check_state(v, 0.0, 0.0, f"{reader.dataroot / reader.version / 'ego_pose.json'}: poses at sample {kf.token}")
+    kin = scene_kinematics(sd, reader.dataroot / reader.version / "ego_pose.json")
+    t_kf, yaw_kf = kin.t, kin.yaw
+    labels = label_scene(labeler, kin, sd.name)  # every keyframe's, from the chosen labeler
     records, kept = [], []
     for i, kf in enumerate(kfs):
         fut, fut_mask = ego_future(l2g, i)
@@ -236,9 +242,7 @@ def _extract_records(sd: SceneData, reader: NuScenesReader, options: BuildOption
         goal = mission_goal(fut, fut_mask, options.mission_threshold_m)
         speed, acc, yaw_rate, source = _ego_state(sd, reader, kf, t_kf[i])
         stats.state_from_poses += source == "poses"
-        n_valid = min(7, n_kf - i)
-        pad = np.arange(i, i + 7).clip(max=n_kf - 1)
-        per, cum, m_mask = meta_actions(yaw_kf[pad], speed_kf[pad], pos_kf[pad], n_valid, options.thresholds)
+        per, cum, m_mask = labels[i]
         objs = check_objects(provider.objects(ctx, kf.token),
                              f"perception {getattr(provider, 'name', type(provider).__name__)!r}: sample {kf.token}")
         key = select_key_objects(objs, speed, l0=options.l0, kappa=options.kappa, max_objects=options.max_objects)
@@ -383,6 +387,7 @@ class _Job:
     annotator: Annotator
     output: Path
     maps: map_expansion.MapSet | None = None  # None: the dataroot has no map expansion
+    labeler: object = None  # the configured meta-action labeler
 
 
 _JOB: _Job | None = None  # set before forking workers
@@ -406,7 +411,8 @@ def _build_scene(item: tuple[str, dict]) -> dict:
     sd = job.reader.scene_data(scene, sp)
     timer.add("extraction", t1)
     before = AnnotatorStats(**vars(job.annotator.stats))
-    records, gt, stats = _scene_records(sd, job.reader, job.options, job.provider, job.annotator, timer)
+    records, gt, stats = _scene_records(sd, job.reader, job.options, job.provider, job.annotator, timer,
+                                        job.labeler)
     t1 = time.perf_counter()
     write_jsonl(rec_file, records)
     save_arrays(marker.with_suffix(".npz"), gt)
@@ -455,13 +461,13 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
         from llavida_core.plugins import load_registry
 
         registry = load_registry()
-    provider = _perception(options, registry)
+    provider, labeler = _perception(options, registry), build_labeler(options, registry)  # before any write
     reader = NuScenesReader(dataroot, version)
     splits = reader.scene_splits()
     timer.add("table_load", t0)
     selected = list(SPLITS) if split == "all" else [split]
-    _prepare_output(output, _fingerprint(reader.dataroot, version, split, options), overwrite,
-                    {sp: [sc["name"] for sc in splits[sp]] for sp in selected})
+    _prepare_output(output, _fingerprint(reader.dataroot, version, split, options, labeler), overwrite,
+                    {sp: [sc["name"] for sc in splits[sp]] for sp in selected}, labeler.describe())
     recorded = options
     if options.annotator == "openai" and workers > 1:  # the rate limit is per process: share it out
         options = options.model_copy(update={"openai": options.openai.model_copy(
@@ -474,7 +480,7 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
     # a scene built before its map part existed (or before the expansion was downloaded) is built again
     todo = [(sp, sc) for sp, sc in work if not all(p.is_file() for p in _paths(output, sp, sc["name"]))
             or (maps is not None and not _map_part(output, sp, sc["name"]).is_file())]
-    _JOB = _Job(reader, options, provider, annotator, output, maps)
+    _JOB = _Job(reader, options, provider, annotator, output, maps, labeler)
     try:
         _run_scenes(todo, workers, progress, timer)
     finally:
@@ -493,15 +499,26 @@ def _build_dataset(dataroot, version: str, output: Path, *, split: str, options:
         else:
             map_expansion.assemble(map_file, [_map_part(output, sp, s["name"]) for s in splits[sp]],
                                    output / "gt" / f"{sp}.npz")
-    metadata = _metadata(reader, version, recorded, provider, annotator, selected, split_stats, annot_stats)
-    metadata["map"] = maps.describe() if maps is not None else None
+    metadata = {**_metadata(reader, version, recorded, provider, annotator, selected, split_stats, annot_stats),
+                "map": maps.describe() if maps is not None else None,
+                "labeler": {**labeler.describe(), "plugin": registry.plugin_of("labeler", labeler.name)}}
     write_json(output / "metadata.json", metadata)
     timer.add("writing", t1)
     # requests and cache hits of this run only (a resumed scene cost nothing now)
     return {"output": str(output), "splits": metadata["splits"], "scenes": len(work), "scenes_skipped": skipped,
             "keyframes": sum(s.keyframes for s in split_stats.values()), "seconds": dict(timer.seconds),
             "wall_s": time.perf_counter() - t_start, "workers": workers,
-            "annotator_requests": run_requests, "annotator_cache_hits": run_hits}
+            "annotator_requests": run_requests, "annotator_cache_hits": run_hits,
+            "reasoning_acceptance": acceptance(labeler.name, annot_stats)}
+
+
+def acceptance(labeler_name: str, annot_stats: dict) -> dict:
+    """The annotator's acceptance per split, with the labeler whose cumulative meta-actions verified it."""
+    out = {"labeler": labeler_name}
+    for sp, st in annot_stats.items():
+        out[sp] = {"annotated": st.annotated, "accepted": st.accepted,
+                   "rate": round(st.accepted / st.annotated, 4) if st.annotated else None}
+    return out
 
 
 def _run_scenes(todo: list, workers: int, progress: bool, timer: _Timer) -> None:

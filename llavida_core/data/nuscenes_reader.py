@@ -175,10 +175,21 @@ class NuScenesReader:
         return SceneData(scene["token"], scene["name"], split, description, location, keyframes, poses,
                          self._can_poses(scene["name"]), anns)
 
+    def scene_poses(self, scene: dict, split: str) -> SceneData:
+        """The keyframes (without cameras) and pose track of a scene, no CAN bus or annotations: what the
+        meta-action labelers read (``labeler train`` reads every scene; ``scene_data`` costs ~10x more)."""
+        try:
+            keyframes = self._keyframes(scene, cameras=False)
+            poses = self._pose_track(keyframes)
+        except KeyError as err:
+            raise UserError(f"nuScenes tables under {self.dataroot / self.version} reference a missing token "
+                            f"{err} (scene {scene['name']})") from None
+        return SceneData(scene["token"], scene["name"], split, "", "", keyframes, poses, None, None)
+
     def _table(self, name: str) -> Path:
         return self.dataroot / self.version / f"{name}.json"
 
-    def _keyframes(self, scene: dict) -> list[Keyframe]:
+    def _keyframes(self, scene: dict, cameras: bool = True) -> list[Keyframe]:
         nusc = self.nusc
         out, seen = [], set()
         token = scene["first_sample_token"]
@@ -195,7 +206,7 @@ class NuScenesReader:
             self._check_finite(pose, "ego_pose")
             calib = nusc.get("calibrated_sensor", lidar["calibrated_sensor_token"])
             self._check_finite(calib, "calibrated_sensor")
-            cams = {ch: self._camera(sample, ch) for ch in CAMERAS}
+            cams = {ch: self._camera(sample, ch) for ch in CAMERAS} if cameras else {}
             kf = Keyframe(token, sample["timestamp"], lidar2global(pose, calib), pose, calib, cams)
             self._check_step(out[-1] if out else None, kf, scene)
             out.append(kf)

@@ -55,6 +55,27 @@ def flatten_v1(data: dict) -> dict:
     return out
 
 
+class LabelerSpec(BaseModel):
+    """``labeler: {name, options}``: a registered meta-action labeler and its options (parsed by the labeler's
+    own options class when the build starts; the rule labeler's are ``thresholds``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field("rule", min_length=1, max_length=100)
+    options: dict[str, Any] = {}
+
+
+def rule_thresholds(options: dict) -> MetaActionConfig:
+    """``labeler.options`` of the rule labeler as its thresholds (a bad one: ValueError naming it)."""
+    from pydantic import ValidationError
+
+    try:
+        return MetaActionConfig.model_validate(options)
+    except ValidationError as err:
+        first = err.errors()[0]
+        raise ValueError(f"labeler.options.{'.'.join(map(str, first['loc']))}: {first['msg']}") from None
+
+
 class BuildOptions(BaseModel):
     """Every option of a build; all of it is recorded in DS/metadata.json."""
 
@@ -69,7 +90,8 @@ class BuildOptions(BaseModel):
     kappa: float = Field(DEFAULT_KAPPA_S, ge=0, le=100)  # s
     max_objects: int | None = Field(None, ge=0, le=1000)  # None: all within L(v)
     all_categories: bool = False  # objects of every category, not only the ten detection classes
-    thresholds: MetaActionConfig = MetaActionConfig()
+    thresholds: MetaActionConfig = MetaActionConfig()  # the rule labeler's options
+    labeler: LabelerSpec = LabelerSpec()  # the meta-action labeler (kind ``labeler``)
     mission_threshold_m: float = Field(2.0, ge=0, le=1000)
     annotator: Literal["template", "openai"] = "template"
     openai: OpenAIOptions = OpenAIOptions()
@@ -81,6 +103,25 @@ class BuildOptions(BaseModel):
     @classmethod
     def _version_1(cls, data):
         return nest_v1(data) if isinstance(data, dict) else data
+
+    @model_validator(mode="after")
+    def _rule_thresholds(self):
+        """One spelling of the rule labeler's options: ``labeler: {name: rule, options: {...}}`` is stored as
+        ``thresholds`` (so both spellings make the same dataset, fingerprint and metadata)."""
+        if self.labeler.name == "rule" and self.labeler.options:
+            if self.thresholds != MetaActionConfig():
+                raise ValueError("the rule labeler's thresholds are given twice (thresholds and labeler.options); "
+                                 "give them once")
+            self.thresholds = rule_thresholds(self.labeler.options)
+            self.labeler = LabelerSpec()
+        elif self.labeler.name != "rule" and self.thresholds != MetaActionConfig():
+            raise ValueError(f"thresholds are the rule labeler's options; labeler {self.labeler.name!r} does not "
+                             f"read them (drop them or choose labeler rule)")
+        return self
+
+    def labeler_options(self) -> dict:
+        """The options the chosen labeler is configured with: ``thresholds`` for the rule labeler."""
+        return self.thresholds.model_dump() if self.labeler.name == "rule" else dict(self.labeler.options)
 
 
 def prompt_of(data_options: dict) -> PromptOptions:

@@ -130,8 +130,8 @@ def _forced_length(loaded, messages, images, answer: str, prefix: str) -> int:
 
 def latency_cases(loaded, ds, records: list[dict], mode: str, image_size=NUSCENES_SIZE) -> list[tuple]:
     """``(encoded prompt, forced output length)`` per record for a latency mode."""
+    from llavida_core.modelio.samples import with_prefix
     from llavida_core.prompts import PromptOptions, prompt_messages, views_for
-    from llavida_core.training.sampling import with_prefix
 
     layout, views, answer_mode, _ = LATENCY_MODES[mode]
     options = PromptOptions(layout=layout, views=views)
@@ -148,7 +148,7 @@ def latency_cases(loaded, ds, records: list[dict], mode: str, image_size=NUSCENE
 
 def time_cases(loaded, cases: list[tuple], *, repeats: int, kv_cache: bool, warmup: int = 1) -> dict:
     """Medians over samples x repeats of prefill / roll-out / total ms, prompt and output tokens."""
-    from llavida_core.inference.engine import PrefixCache, generate
+    from llavida_core.modelio.engine import PrefixCache, generate
 
     cache = PrefixCache(loaded) if kv_cache else None
     for enc, n in cases[:warmup]:  # warm-up (allocator, kernels) and, with kv_cache, the one prefix prefill
@@ -207,7 +207,7 @@ def sampling(loaded, ds, *, k: int = 16, new_tokens: int = 32, repeats: int = 2,
     import torch
 
     from llavida_core.backbones.encoding import model_inputs
-    from llavida_core.inference.engine import (
+    from llavida_core.modelio.engine import (
         generate,
         model_device,
         pad_token_id,

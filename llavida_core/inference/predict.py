@@ -63,7 +63,7 @@ def parse_tokens(values: list[str] | None) -> list[str] | None:
 
 def select_samples(dataset, split: str, tokens: list[str] | None) -> list:
     """The split's samples in record order, or the named ones in the order given (unknown token: error)."""
-    from llavida_core.training.data import load_samples
+    from llavida_core.modelio.samples import load_samples
 
     samples = load_samples(dataset, split)
     if tokens is None:
@@ -104,7 +104,7 @@ class TrainedWith:
 def trained_with(model) -> TrainedWith | None:
     """The training record of a model directory as :class:`TrainedWith` (None: no record, e.g. a hub id)."""
     from llavida_core.data.options import prompt_of
-    from llavida_core.training.checkpoints import TRAINING_FILE, training_options
+    from llavida_core.modelio.saved import TRAINING_FILE, training_options
 
     if model is None or not Path(model).is_dir():
         return None
@@ -157,15 +157,14 @@ def parse_warning(rows: list[dict], mode: str, new_tokens: int, trained: Trained
 def check_model_options(model_dir, dataset) -> None:
     """Exit 2 when the model was trained with other prompt options (layout, views, ...) than the data, or
     its weight files are not the ones llavida saved."""
-    from llavida_core.training.checkpoints import check_digests, check_options
+    from llavida_core.modelio.saved import check_digests, check_options
 
     check_options(model_dir, dataset.options)
     check_digests(model_dir)
 
 
 def encode_prompt(loaded, sample, mode: str):
-    from llavida_core.training.data import encode_sample
-    from llavida_core.training.sampling import with_prefix
+    from llavida_core.modelio.samples import encode_sample, with_prefix
 
     enc = encode_sample(loaded, sample, with_answer=False)
     prefix = MODE_PREFIX[mode]
@@ -190,7 +189,7 @@ def predict(loaded, samples: list, options: PredictOptions, *, progress: bool = 
     """Greedy answers of ``loaded`` for ``samples`` as output rows (see the module docstring)."""
     from tqdm.auto import tqdm
 
-    from llavida_core.inference.engine import PrefixCache, decode_texts, generate
+    from llavida_core.modelio.engine import PrefixCache, decode_texts, generate
 
     options.check()
     cache = PrefixCache(loaded) if options.kv_cache else None

@@ -30,8 +30,8 @@ def subset_gt(gt, tokens: list[str]):
 
 
 def predict_stage(rt, stage: str, samples, work: Path) -> dict[str, str]:
-    from llavida_core.inference.sampling import greedy_answers
-    from llavida_core.training.sampling import encode_prompts
+    from llavida_core.modelio.generation import greedy_answers
+    from llavida_core.modelio.samples import encode_prompts
 
     cfg = rt.config.eval
     loaded = rt.load_stage_model(stage)
@@ -141,7 +141,7 @@ def run_eval(ctx) -> None:
     from llavida_core.evaluation.comparisons import block
     from llavida_core.evaluation.groundtruth import load_gt
 
-    rt, cfg, work = ctx.state["runtime"], ctx.config, ctx.work
+    rt, cfg, work = ctx.runtime, ctx.config, ctx.work
     split = cfg.eval.split
     dataset = rt.eval_dataset()
     samples = rt.samples(split, limit=cfg.eval.max_samples, evaluation=True, subset=cfg.eval.subset)

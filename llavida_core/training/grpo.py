@@ -20,7 +20,8 @@ import numpy as np
 
 from llavida_core.answer import parse_answer
 from llavida_core.io import write_json
-from llavida_core.training.data import TokenCounter, load_images
+from llavida_core.modelio.samples import load_images
+from llavida_core.training.data import TokenCounter
 
 
 def rollout_seed(seed: int, step: int, indices: list[int]) -> int:
@@ -51,7 +52,7 @@ class Rollout:
     def __call__(self, indices: list[int], step: int) -> dict:
         import torch
 
-        from llavida_core.inference.sampling import sample_answers
+        from llavida_core.modelio.generation import sample_answers
         from llavida_core.training.loss import group_advantages
 
         cfg = self.cfg
@@ -85,13 +86,13 @@ class _IndexCollator:
 
 
 def run_grpo(ctx) -> None:
+    from llavida_core.modelio.samples import encode_prompts
     from llavida_core.training import trl_seam
     from llavida_core.training.pipeline import world
-    from llavida_core.training.sampling import encode_prompts
     from llavida_core.training.sft import prepare_model
     from llavida_core.training.tpo import pick_prompts
 
-    cfg, rt = ctx.config, ctx.state["runtime"]
+    cfg, rt = ctx.config, ctx.runtime
     g = cfg.grpo
     work: Path = ctx.work
     prompts = pick_prompts(rt.samples("train"), g.max_prompts, cfg.seed)

@@ -17,14 +17,17 @@ import hashlib
 import json
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from llavida_core.config import DEFAULT_STAGES, STAGES, RunConfig, dump_yaml, read_run_config
 from llavida_core.errors import UserError
 from llavida_core.io import read_json, write_json, write_text
 from llavida_core.paths import refuse_symlink
+
+if TYPE_CHECKING:  # stages.py imports this module
+    from llavida_core.training.stages import Runtime
 
 STAGE_DIRS = {"build": "dataset", "sft": "sft", "pairs": "pairs", "tpo": "tpo", "grpo": "grpo", "eval": "eval"}
 # Config sections each stage's output depends on (recorded in its marker).
@@ -148,12 +151,12 @@ def first_difference(a: Any, b: Any, path: str = "") -> str | None:
 
 @dataclass
 class Context:
-    """What a stage function gets: the run, its config, and where to write."""
+    """What a stage function gets: the run, its config, where to write, and what the stages share."""
 
     run_dir: Path
     config: RunConfig
     work: Path = Path()  # this stage's partial directory (write here)
-    state: dict = field(default_factory=dict)  # shared between stages of one invocation (loaded objects)
+    runtime: Runtime | None = None  # shared between the stages of one invocation (stages.make_pipeline sets it)
 
     def final(self, stage: str) -> Path:
         return self.run_dir / STAGE_DIRS[stage]

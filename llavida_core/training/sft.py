@@ -14,14 +14,9 @@ import numpy as np
 
 from llavida_core.errors import UserError
 from llavida_core.io import write_json
-from llavida_core.training import checkpoints
-from llavida_core.training.data import (
-    EncodedDataset,
-    SFTCollator,
-    TokenCounter,
-    encode_sample,
-    sequence_length,
-)
+from llavida_core.modelio import saved
+from llavida_core.modelio.samples import encode_sample
+from llavida_core.training.data import EncodedDataset, SFTCollator, TokenCounter, sequence_length
 
 STANDSTILL = np.zeros((6, 2))
 
@@ -95,21 +90,21 @@ def val_score(reward, samples, answers) -> dict:
 
 def select_checkpoint(ctx, backbone, cands: list[Path], *, val_samples, lora: bool, base_dir, reward,
                       options) -> dict:
-    from llavida_core.inference.sampling import greedy_answers
-    from llavida_core.training.sampling import encode_prompts
+    from llavida_core.modelio.generation import greedy_answers
+    from llavida_core.modelio.samples import encode_prompts
 
     cfg = ctx.config
     if cfg.sft.select == "last" or not val_samples:
         why = "config sft.select = last" if cfg.sft.select == "last" else "no val split: the last checkpoint"
         return {"criterion": "last", "reason": why, "selected": cands[-1].name,
-                "candidates": [{"checkpoint": c.name, "step": checkpoints.checkpoint_step(c)} for c in cands]}
+                "candidates": [{"checkpoint": c.name, "step": saved.checkpoint_step(c)} for c in cands]}
     rows = []
     for c in cands:
-        loaded = checkpoints.load_checkpoint(backbone, c, base_dir=base_dir, lora=lora, options=options)
+        loaded = saved.load_checkpoint(backbone, c, base_dir=base_dir, lora=lora, options=options)
         enc, prefix = encode_prompts(loaded, val_samples, direct_prefill=cfg.eval.direct_prefill)
         answers = greedy_answers(loaded, enc, cfg.eval.max_new_tokens, batch_size=cfg.eval.batch_size,
                                  prefix=prefix, desc=f"val {c.name}")
-        rows.append({"checkpoint": c.name, "step": checkpoints.checkpoint_step(c),
+        rows.append({"checkpoint": c.name, "step": saved.checkpoint_step(c),
                      **val_score(reward, val_samples, answers)})
     scored = [r for r in rows if r["val_l2"] is not None]
     if not scored:
@@ -125,7 +120,7 @@ def run_sft(ctx) -> None:
     from llavida_core.training.pipeline import is_main, world
 
     cfg = ctx.config
-    rt = ctx.state["runtime"]
+    rt = ctx.runtime
     backbone, dataset = rt.backbone, rt.dataset()
     work: Path = ctx.work
     train = rt.samples("train")
@@ -149,17 +144,17 @@ def run_sft(ctx) -> None:
     if not is_main():
         return
     # complete ones only: a kill mid-rotation leaves a half-deleted older one, which no uninterrupted run has
-    cands = [c for c in checkpoints.checkpoint_dirs(trainer_dir) if trl_seam.checkpoint_problem(c) is None]
+    cands = [c for c in saved.checkpoint_dirs(trainer_dir) if saved.checkpoint_problem(c) is None]
     val = rt.samples("val", limit=cfg.sft.select_max_samples, subset=cfg.sft.select_subset) \
         if cfg.sft.select == "val_l2" else []
     selection = select_checkpoint(ctx, backbone, cands, val_samples=val, lora=cfg.sft.finetune != "full",
                                   base_dir=base_dir, reward=rt.selection_reward(),
                                   options=rt.backbone_options)
     chosen = trainer_dir / selection["selected"]
-    best = checkpoints.load_checkpoint(backbone, chosen, base_dir=base_dir, lora=cfg.sft.finetune != "full",
-                                       options=rt.backbone_options)
-    checkpoints.save_model(best, work / "model", backbone=backbone.name, data_options=dataset.options,
-                           stage="sft", extra={"checkpoint": selection["selected"]}, dtype=rt.save_dtype())
+    best = saved.load_checkpoint(backbone, chosen, base_dir=base_dir, lora=cfg.sft.finetune != "full",
+                                 options=rt.backbone_options)
+    saved.save_model(best, work / "model", backbone=backbone.name, data_options=dataset.options,
+                     stage="sft", extra={"checkpoint": selection["selected"]}, dtype=rt.save_dtype())
     write_json(work / "selection.json", selection)
     processes = world()
     write_json(work / "train_summary.json", {

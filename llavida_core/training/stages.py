@@ -8,7 +8,7 @@ from pathlib import Path
 from llavida_core.config import RunConfig
 from llavida_core.errors import UserError
 from llavida_core.io import write_json
-from llavida_core.training.pipeline import Context, Pipeline, is_main
+from llavida_core.training.pipeline import Context, Pipeline, StageFn, is_main
 
 EVAL_VARIANT = "perception_eval"  # RUN/dataset/<this>: the eval split built with eval.perception
 
@@ -26,8 +26,8 @@ def check_model_source(cfg: RunConfig, backbone) -> None:
 def check_run(cfg: RunConfig, registry) -> None:
     """What ``llavida train`` (and each run of ``compare`` / ``ablate``) checks before any stage starts: one
     line, exit 2, nothing written."""
+    from llavida_core.modelio.saved import backbone_of
     from llavida_core.reward import compose
-    from llavida_core.training.checkpoints import backbone_of
 
     if cfg.backbone is None:  # a model llavida saved names its backbone (another one: check_model_type refuses)
         cfg.backbone = backbone_of(cfg.model, None)
@@ -42,6 +42,7 @@ def check_run(cfg: RunConfig, registry) -> None:
     check_finetune(cfg)
     compose(registry, cfg.rewards, cfg.tpo.reward)  # unknown names, bad options
     registry.perception(cfg.eval.perception.partition(":")[0])
+    registry.labeler(cfg.data.options.labeler.name, cfg.data.options.labeler_options())  # unknown, bad options
     if cfg.data.dataroot is not None and not Path(cfg.data.dataroot).is_dir():
         raise UserError(f"--dataroot not found: {cfg.data.dataroot}")
 
@@ -112,7 +113,7 @@ class Runtime:
     def samples(self, split: str, limit: int | None = None, *, evaluation: bool = False, subset: str = "first"):
         """A split's samples in record order; ``limit`` keeps the first N (``subset="first"``) or N spread
         evenly over the split (``"spread"``: every scene, not the first few, when records go scene by scene)."""
-        from llavida_core.training.data import load_samples, pick
+        from llavida_core.modelio.samples import load_samples, pick
 
         ds = self.eval_dataset() if evaluation else self.dataset()
         if not ds.has_split(split):
@@ -153,7 +154,7 @@ class Runtime:
         return base
 
     def load_stage_model(self, stage: str):
-        from llavida_core.training.checkpoints import check_digests, check_options
+        from llavida_core.modelio.saved import check_digests, check_options
 
         model_dir = self.ctx.final(stage) / "model"
         if not model_dir.is_dir():
@@ -167,15 +168,16 @@ class Runtime:
         policy saved as ``<stage>/model``; returns ``{"result", "resume", "seconds"}`` (None off the main one)."""
         import time
 
-        from llavida_core.training import checkpoints, trl_seam
+        from llavida_core.modelio import saved
+        from llavida_core.training import trl_seam
 
         t0 = time.perf_counter()
         result, resume = trl_seam.train(trainer, trainer_dir)
         seconds = time.perf_counter() - t0
         if not is_main():
             return None
-        checkpoints.save_model(policy, self.ctx.work / "model", backbone=self.backbone.name,
-                               data_options=self.dataset().options, stage=stage, extra=extra, dtype=self.save_dtype())
+        saved.save_model(policy, self.ctx.work / "model", backbone=self.backbone.name,
+                         data_options=self.dataset().options, stage=stage, extra=extra, dtype=self.save_dtype())
         return {"result": result, "resume": resume, "seconds": seconds}
 
     def reward(self):
@@ -244,12 +246,12 @@ def synthetic_root(ctx: Context) -> Path:
     return root
 
 
-def run_build(ctx: Context) -> None:
-    """Synthetic nuScenes (when no dataroot is given) + the NuScenes-TP dataset directory."""
+def run_build(ctx: Context, registry) -> None:
+    """Synthetic nuScenes (when no dataroot is given) + the NuScenes-TP dataset directory. It needs the registry
+    only (perception, labelers), not a :class:`Runtime`: a build-only run has no backbone."""
     from llavida_core.data.builder import build_dataset
 
     cfg = ctx.config
-    rt: Runtime = ctx.state["runtime"]
     dataroot = cfg.data.dataroot
     if dataroot is None:
         dataroot = synthetic_root(ctx)
@@ -257,14 +259,21 @@ def run_build(ctx: Context) -> None:
         raise UserError(f"--dataroot not found: {dataroot}")
     options = cfg.data.options  # validated with the config, before anything was written
     summary = build_dataset(dataroot, cfg.data.version, ctx.work, split="all", options=options,
-                            overwrite=True, registry=rt.registry)
+                            overwrite=True, registry=registry)
     if cfg.eval.perception != "gt":  # the evaluation variant: same prompts, objects from the detector
         variant = options.model_copy(update={"perception": cfg.eval.perception,
                                              "perception_options": dict(cfg.eval.perception_options)})
         summary["perception_eval"] = build_dataset(dataroot, cfg.data.version, ctx.work / EVAL_VARIANT,
                                                    split=cfg.eval.split, options=variant, overwrite=True,
-                                                   registry=rt.registry)
+                                                   registry=registry)
     write_json(ctx.work / "build_summary.json", summary)
+
+
+def build_stage(registry) -> StageFn:
+    """The build stage as a pipeline stage function (``llavida train``'s, and a shared build-only run's)."""
+    from functools import partial
+
+    return partial(run_build, registry=registry)
 
 
 def make_pipeline(run_dir, config: RunConfig, registry, *, callbacks: dict | None = None) -> Pipeline:
@@ -273,9 +282,9 @@ def make_pipeline(run_dir, config: RunConfig, registry, *, callbacks: dict | Non
     from llavida_core.training.sft import run_sft
     from llavida_core.training.tpo import run_pairs, run_tpo
 
-    pipeline = Pipeline(run_dir, config, {"build": run_build, "sft": run_sft, "pairs": run_pairs, "tpo": run_tpo,
-                                          "grpo": run_grpo, "eval": run_eval})
-    pipeline.ctx.state["runtime"] = Runtime(pipeline.ctx, registry, callbacks=callbacks)
+    pipeline = Pipeline(run_dir, config, {"build": build_stage(registry), "sft": run_sft, "pairs": run_pairs,
+                                          "tpo": run_tpo, "grpo": run_grpo, "eval": run_eval})
+    pipeline.ctx.runtime = Runtime(pipeline.ctx, registry, callbacks=callbacks)
     return pipeline
 
 

@@ -17,15 +17,9 @@ import numpy as np
 
 from llavida_core.backbones.encoding import model_inputs
 from llavida_core.io import write_json, write_jsonl
-from llavida_core.training import checkpoints
-from llavida_core.training.data import (
-    EncodedDataset,
-    PairCollator,
-    Sample,
-    TokenCounter,
-    load_images,
-    sequence_length,
-)
+from llavida_core.modelio import saved
+from llavida_core.modelio.samples import Sample, load_images
+from llavida_core.training.data import EncodedDataset, PairCollator, TokenCounter, sequence_length
 from llavida_core.training.pairs import (
     build_pair,
     read_pairs,
@@ -49,11 +43,11 @@ def pick_prompts(samples: list[Sample], max_prompts: int | None, seed: int) -> l
 def run_pairs(ctx) -> None:
     # Shared-prefix sampling: each prompt is prefilled once and its cache expanded K ways (the same samples as
     # generate(num_return_sequences=K) in float64; tests/test_inference_sampling.py).
-    from llavida_core.inference.sampling import sample_answers
+    from llavida_core.modelio.generation import sample_answers
+    from llavida_core.modelio.samples import encode_prompts
     from llavida_core.training.pipeline import gather_merge, is_main, rank, world
-    from llavida_core.training.sampling import encode_prompts
 
-    cfg, rt = ctx.config, ctx.state["runtime"]
+    cfg, rt = ctx.config, ctx.runtime
     ref = rt.load_stage_model("sft")
     prompts = pick_prompts(rt.samples("train"), cfg.tpo.max_prompts, cfg.seed)
     encoded, prefix = encode_prompts(ref, prompts, direct_prefill=False)
@@ -66,7 +60,7 @@ def run_pairs(ctx) -> None:
                                         prefix=prefix, desc=f"sampling K={cfg.tpo.k}", shard=shard))
     greedy = [None] * len(prompts)
     if cfg.tpo.rejected == "greedy":
-        from llavida_core.inference.sampling import greedy_answers
+        from llavida_core.modelio.generation import greedy_answers
 
         greedy = gather_merge(greedy_answers(ref, encoded, cfg.tpo.max_new_tokens, batch_size=cfg.tpo.sample_batch,
                                              prefix=prefix, desc="greedy answers", shard=shard))
@@ -111,7 +105,7 @@ def reference_logps(ref, items: list[dict], batch_size: int = 4) -> list[tuple[f
     """log π_ref(y+|x), log π_ref(y-|x) per pair, from the explicitly loaded reference model."""
     import torch
 
-    from llavida_core.inference.sampling import progress
+    from llavida_core.modelio.generation import progress
     from llavida_core.training.loss import sequence_logps
 
     collate = PairCollator(ref, with_ref=False)
@@ -142,7 +136,7 @@ def run_tpo(ctx) -> None:
     from llavida_core.training.pipeline import is_main, world
     from llavida_core.training.sft import prepare_model
 
-    cfg, rt = ctx.config, ctx.state["runtime"]
+    cfg, rt = ctx.config, ctx.runtime
     rows = read_pairs(ctx.final("pairs") / "pairs.jsonl")
     work: Path = ctx.work
     sft_dir = ctx.final("sft") / "model"
@@ -150,9 +144,9 @@ def run_tpo(ctx) -> None:
         # Nothing to prefer: the TPO model is the SFT model, and the summary says so.
         if is_main():
             policy = rt.load_stage_model("sft")
-            checkpoints.save_model(policy, work / "model", backbone=rt.backbone.name,
-                                   data_options=rt.dataset().options, stage="tpo",
-                                   extra={"note": "no pairs: the SFT model unchanged"}, dtype=rt.save_dtype())
+            saved.save_model(policy, work / "model", backbone=rt.backbone.name,
+                             data_options=rt.dataset().options, stage="tpo",
+                             extra={"note": "no pairs: the SFT model unchanged"}, dtype=rt.save_dtype())
             write_json(work / "train_summary.json", {"pairs": 0, "steps": 0, "note": "no pairs: SFT model copied"})
         return
     policy = rt.load_stage_model("sft")

@@ -21,7 +21,6 @@ LR schedule, progress bar, torchrun/accelerate process groups.
 
 from __future__ import annotations
 
-import math
 import re
 from dataclasses import dataclass, field
 from typing import Any
@@ -413,17 +412,6 @@ class OnlineGRPOTrainer(_GroupedOptimizerMixin, Trainer):
         return super().log(logs, start_time)
 
 
-class StopAfterSteps(TrainerCallback):
-    """Stops training after ``n`` optimizer steps (tests simulate a killed run with it)."""
-
-    def __init__(self, n: int, exc: type[BaseException] = KeyboardInterrupt):
-        self.n, self.exc = n, exc
-
-    def on_save(self, args, state, control, **kwargs):
-        if state.global_step >= self.n:
-            raise self.exc(f"stopped after step {state.global_step}")
-
-
 def restore_weights(model, checkpoint) -> None:
     """Load a checkpoint's weights through ``from_pretrained`` (with the model's key conversion).
 
@@ -445,6 +433,7 @@ def train(trainer: Trainer, output_dir):
     Returns ``(TrainOutput, checkpoint resumed from or None)``."""
     import logging
 
+    from llavida_core.modelio.saved import last_checkpoint
     from llavida_core.training.progress import use_stage_progress
 
     use_stage_progress(trainer, getattr(trainer, "stage", "train").lower())
@@ -493,56 +482,3 @@ def finished_run(trainer: Trainer, checkpoint, output_dir):
     if trainer.args.should_save:  # the main process, as the Trainer's own rotation
         rotate_checkpoints(str(output_dir), trainer.args.save_total_limit)
     return TrainOutput(trainer.state.global_step, None, {})
-
-
-def checkpoint_problem(path) -> str | None:
-    """Why a ``checkpoint-N`` directory cannot be resumed from (a kill mid-save), or None when it is whole.
-
-    transformers' ``get_last_checkpoint`` only looks at the name, so a checkpoint cut short by a kill was
-    picked on every rerun and failed every time (``trainer_state.json`` missing or truncated).
-    """
-    import json
-    from pathlib import Path
-
-    path = Path(path)
-    try:
-        state = json.loads((path / "trainer_state.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return "no readable trainer_state.json"
-    if not isinstance(state, dict) or state.get("global_step") != int(path.name.rsplit("-", 1)[-1]):
-        return "trainer_state.json does not match its step"
-    weights = ("model.safetensors", "model.safetensors.index.json", "adapter_model.safetensors",
-               "pytorch_model.bin")
-    if not any((path / w).is_file() for w in weights):
-        return "no model weights"
-    for name in ("optimizer.pt", "scheduler.pt"):
-        if not (path / name).is_file():
-            return f"no {name}"
-    return None
-
-
-def last_checkpoint(output_dir) -> str | None:
-    """The newest complete ``checkpoint-N`` in ``output_dir``; incomplete ones are skipped with a note."""
-    import re
-    import sys
-    from pathlib import Path
-
-    root = Path(output_dir)
-    if not root.is_dir():
-        return None
-    found = sorted((int(m.group(1)), p) for p in root.iterdir()
-                   if p.is_dir() and (m := re.fullmatch(r"checkpoint-(\d+)", p.name)))
-    for _, path in reversed(found):
-        problem = checkpoint_problem(path)
-        if problem is None:
-            return str(path)
-        print(f"note: skipping incomplete checkpoint {path} ({problem}); resuming from an earlier one",
-              file=sys.stderr)
-    return None
-
-
-def total_steps(num_samples: int, cfg, processes: int) -> int:
-    if cfg.max_steps is not None:
-        return cfg.max_steps
-    per_step = cfg.global_batch
-    return max(1, math.ceil(num_samples / per_step) * math.ceil(cfg.epochs))

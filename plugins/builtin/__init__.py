@@ -1,5 +1,8 @@
-"""Built-in plugin `core`: the image tilers and the `l2`, `collision`, `format`, `drivable` and `pdms` rewards."""
+"""Built-in plugin `core`: the image tilers, the `l2`, `collision`, `format`, `drivable` and `pdms` rewards and
+the `rule` and `model` meta-action labelers."""
 
+from llavida_core.data.labelers import RuleLabeler
+from llavida_core.data.model_labeler import ModelLabeler
 from llavida_core.hookspecs import hookimpl
 from llavida_core.map_rewards import DrivableReward, PDMSReward
 from llavida_core.reward import CollisionReward, FormatReward, L2Reward
@@ -19,3 +22,9 @@ def register_rewards(register):
     register(FormatReward())
     register(DrivableReward())
     register(PDMSReward())
+
+
+@hookimpl
+def register_labelers(register):
+    register(RuleLabeler())
+    register(ModelLabeler())

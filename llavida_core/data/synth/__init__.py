@@ -116,7 +116,8 @@ def _validate(scenes: int, version: str, seed: int, density: int, image_size, jp
 
 def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 0, density: int = 12, *,
                image_size: tuple[int, int] = (320, 180), images: bool = True, jpeg_quality: int = 50,
-               render_cameras: tuple[str, ...] | None = None, progress: bool = False) -> dict:
+               render_cameras: tuple[str, ...] | None = None, progress: bool = False,
+               expert_labels: bool = True) -> dict:
     """Write a synthetic nuScenes dataroot at ``output``; returns a summary (per-scene counts, files).
 
     ``density``: agents near the ego (within 50 m) at any keyframe, about the annotations per keyframe
@@ -124,6 +125,8 @@ def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 
     tables, CAN bus and map only (no JPEG, no LIDAR_TOP point file): benchmark sets of table size.
     ``render_cameras`` (e.g. ``("CAM_FRONT",)``): draw only these cameras; the others get one blank
     sky-and-ground image each (rendering is most of the time; a front-view dataset never reads them).
+    ``expert_labels``: also write ``<version>/expert_meta_actions.jsonl``, the script's intended meta-actions
+    (:mod:`llavida_core.data.synth.expert`; no other file depends on it).
     """
     from llavida_core.data.synth import writer
     from llavida_core.data.synth.rig import CAMERA_CHANNELS
@@ -147,12 +150,14 @@ def synthesize(output, scenes: int = 3, version: str = "v1.0-mini", seed: int = 
     real = root.resolve()
     with exclusive_lock(real.parent / f".{real.name}.lock", f"synthetic dataroot {root}", remove=True):
         _check_output(root, version, options)  # again under the lock: another run may have written meanwhile
-        return _write_root(root, names, opts, options, progress)
+        return _write_root(root, names, opts, options, progress, expert_labels)
 
 
-def _write_root(root: Path, names: list[tuple[str, str]], opts, options: dict, progress: bool) -> dict:
+def _write_root(root: Path, names: list[tuple[str, str]], opts, options: dict, progress: bool,
+                expert_labels: bool = True) -> dict:
     """Stage the tables, images, CAN bus and maps in ``root/.llavida-synth-<version>.tmp``, then commit them."""
-    from llavida_core.data.synth import maps, scenario, writer
+    from llavida_core.data.expert import EXPERT_FILE, write_expert
+    from llavida_core.data.synth import expert, maps, scenario, writer
     from llavida_core.data.synth.rig import CAMERA_CHANNELS, LIDAR_CHANNEL
     from llavida_core.data.synth.tables import TableWriter, static_tables
 
@@ -166,7 +171,7 @@ def _write_root(root: Path, names: list[tuple[str, str]], opts, options: dict, p
         channels = [(c, "camera") for c in CAMERA_CHANNELS] + [(LIDAR_CHANNEL, "lidar")]
         for name, records in static_tables(channels).items():
             tables.extend(name, records)
-        entries = {}
+        entries, expert_rows = {}, []
         iterator = names
         if progress:
             from tqdm import tqdm
@@ -177,6 +182,7 @@ def _write_root(root: Path, names: list[tuple[str, str]], opts, options: dict, p
             for index, (name, split) in enumerate(iterator):
                 scene = scenario.make_scene(name, index, seed, density)
                 entries[name] = writer.write_scene(scene, split, opts, tables, stage)
+                expert_rows += expert.scene_rows(scene.phases, writer.sample_tokens(name, opts))
                 roads.append((entries[name]["location"], maps.road_geometry(name, scene.road, scene.ego.s)))
         except BaseException:
             tables.abort()
@@ -192,6 +198,8 @@ def _write_root(root: Path, names: list[tuple[str, str]], opts, options: dict, p
                    "keyframe_dt_s": scenario.KEYFRAME_DT, "times": "seconds after the scene's first keyframe",
                    "scenes": entries}
         (stage / version / SCRIPTS_FILE).write_text(json.dumps(scripts, indent=1) + "\n", encoding="utf-8")
+        if expert_labels:
+            write_expert(stage / version / EXPERT_FILE, expert_rows)
         committing = True
         n_files, n_bytes = _commit(stage, root, version)
         committing = False

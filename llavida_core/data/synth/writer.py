@@ -317,6 +317,11 @@ def _scene_entry(scene: Scene, split: str, scene_tok: str, log: dict, t0_us: int
     }
 
 
+def sample_tokens(name: str, opts: Options) -> list[str]:
+    """The sample tokens of scene ``name``'s keyframes, in order."""
+    return [token(opts.seed, opts.version, name, "sample", k) for k in range(N_KEYFRAMES)]
+
+
 def write_scene(scene: Scene, split: str, opts: Options, tables: TableWriter, stage: Path) -> dict:
     """Write one scene's records and files under ``stage``; returns its entry for the scripts file."""
     base = (opts.seed, opts.version, scene.name)
@@ -329,7 +334,7 @@ def write_scene(scene: Scene, split: str, opts: Options, tables: TableWriter, st
 
     kf_idx = [scene.ego.index(k * KEYFRAME_DT) for k in range(N_KEYFRAMES)]
     stamps = [t0_us + k * int(KEYFRAME_DT * 1e6) for k in range(N_KEYFRAMES)]
-    sample_tok = [token(*base, "sample", k) for k in range(N_KEYFRAMES)]
+    sample_tok = sample_tokens(scene.name, opts)
     for k in range(N_KEYFRAMES):
         tables.add("sample", {"token": sample_tok[k], "timestamp": stamps[k],
                               "prev": sample_tok[k - 1] if k > 0 else "",

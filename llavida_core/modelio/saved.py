@@ -1,4 +1,5 @@
-"""Saved models of a run: the backbone's own save format plus ``llavida_training.json``.
+"""Saved models: a stage's model (the backbone's own save format plus ``llavida_training.json``) and the
+Trainer's ``checkpoint-N`` folders beside it.
 
 ``llavida_training.json`` records the data options a model was trained with (layout, views, ablations,
 prompt variant), so a later prediction with other options is an error instead of silent garbage.
@@ -129,16 +130,54 @@ def check_options(model_dir, data_options) -> None:
 
 
 def checkpoint_dirs(trainer_dir) -> list[Path]:
-    """``checkpoint-N`` folders, by step."""
+    """``checkpoint-N`` folders, by step (the one scan: SFT's candidates and the resume point)."""
     trainer_dir = Path(trainer_dir)
     if not trainer_dir.is_dir():
         return []
     found = [p for p in trainer_dir.iterdir() if p.is_dir() and re.fullmatch(r"checkpoint-\d+", p.name)]
-    return sorted(found, key=lambda p: int(p.name.split("-")[1]))
+    return sorted(found, key=lambda p: (checkpoint_step(p), p))
 
 
 def checkpoint_step(path) -> int:
     return int(Path(path).name.split("-")[1])
+
+
+def checkpoint_problem(path) -> str | None:
+    """Why a ``checkpoint-N`` directory cannot be resumed from (a kill mid-save), or None when it is whole.
+
+    transformers' ``get_last_checkpoint`` only looks at the name, so a checkpoint cut short by a kill was
+    picked on every rerun and failed every time (``trainer_state.json`` missing or truncated).
+    """
+    import json
+
+    path = Path(path)
+    try:
+        state = json.loads((path / "trainer_state.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "no readable trainer_state.json"
+    if not isinstance(state, dict) or state.get("global_step") != int(path.name.rsplit("-", 1)[-1]):
+        return "trainer_state.json does not match its step"
+    weights = ("model.safetensors", "model.safetensors.index.json", "adapter_model.safetensors",
+               "pytorch_model.bin")
+    if not any((path / w).is_file() for w in weights):
+        return "no model weights"
+    for name in ("optimizer.pt", "scheduler.pt"):
+        if not (path / name).is_file():
+            return f"no {name}"
+    return None
+
+
+def last_checkpoint(output_dir) -> str | None:
+    """The newest complete ``checkpoint-N`` in ``output_dir``; incomplete ones are skipped with a note."""
+    import sys
+
+    for path in reversed(checkpoint_dirs(output_dir)):
+        problem = checkpoint_problem(path)
+        if problem is None:
+            return str(path)
+        print(f"note: skipping incomplete checkpoint {path} ({problem}); resuming from an earlier one",
+              file=sys.stderr)
+    return None
 
 
 def load_checkpoint(backbone, checkpoint, *, base_dir, lora: bool, options=None):

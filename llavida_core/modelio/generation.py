@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 
-from llavida_core.inference.engine import PrefixCache, decode_texts, generate
+from llavida_core.modelio.engine import PrefixCache, decode_texts, generate
 
 
 def progress(iterable, **kwargs):
@@ -50,7 +50,7 @@ def sample_answers(loaded, encoded_prompts: list, k: int, temperature: float, ma
     Seeding as the naive sampler: ``torch.manual_seed(seed * 1_000_003 + batch index)`` per batch of
     ``batch_size`` prompts. ``prefix_cache``: also reuse the constant text prefix across prompts (a
     :class:`PrefixCache`, ``True`` for a fresh one, ``False`` for none). ``shard = (rank, world)``: only this
-    process's batches; the other prompts get ``None`` (:func:`llavida_core.training.pipeline.gather_merge`).
+    process's batches; the other prompts get ``None`` (the training pipeline's ``gather_merge`` merges them).
     """
     import torch
 
@@ -69,8 +69,7 @@ def sample_answers(loaded, encoded_prompts: list, k: int, temperature: float, ma
 def greedy_answers(loaded, encoded_prompts: list, max_new_tokens: int, *, batch_size: int = 8, prefix: str = "",
                    desc: str = "predicting", prefix_cache: PrefixCache | bool = True,
                    shard: tuple[int, int] = (0, 1)) -> list:
-    """One greedy answer per encoded prompt (``prefix`` included); a drop-in for the training module's.
-    ``shard`` as in :func:`sample_answers`."""
+    """One greedy answer per encoded prompt (``prefix`` included). ``shard`` as in :func:`sample_answers`."""
     cache = _prefix_cache(loaded, prefix_cache)
     out: list = [None] * len(encoded_prompts)
     for _, idx in progress(_my_batches(len(encoded_prompts), batch_size, shard), desc=desc, unit="batch"):
