@@ -1,34 +1,19 @@
 """The Typer app, built by a factory from a plugin manager (never at import time).
 
-Each command group lives in its own module under :mod:`llavida_core.commands` exposing
-``register(app)``. Errors of the user (:class:`UserError`) print one line and exit 2.
+Every command comes from a plugin's ``register_commands(cli)`` hook: the built-in ones from the core plugin
+(``plugins/builtin``), whose command modules under :mod:`llavida_core.commands` each expose ``register(app)``.
+Errors of the user (:class:`UserError`) print one line and exit 2.
 """
 
 from __future__ import annotations
 
-import importlib
 import sys
 from dataclasses import dataclass, field
 
 import typer
+from typer.models import DefaultPlaceholder
 
 from llavida_core.errors import UserError
-
-COMMAND_MODULES = (
-    "llavida_core.commands.plugins_cmd",
-    "llavida_core.commands.backbones_cmd",
-    "llavida_core.commands.data_cmd",
-    "llavida_core.commands.evaluate_cmd",
-    "llavida_core.commands.bench_cmd",
-    "llavida_core.commands.train_cmd",
-    "llavida_core.commands.experiments_cmd",
-    "llavida_core.commands.perception_cmd",
-    "llavida_core.commands.synth_cmd",
-    "llavida_core.commands.predict_cmd",
-    "llavida_core.commands.bench_inference_cmd",
-    "llavida_core.commands.config_cmd",
-    "llavida_core.commands.labeler_cmd",
-)
 
 
 @dataclass
@@ -71,8 +56,12 @@ def _print_version(value: bool) -> None:
         raise typer.Exit()
 
 
-def make_app(registry=None) -> typer.Typer:
-    """Build the CLI. ``registry`` (a :class:`llavida_core.plugins.Registry`) is for tests."""
+def make_app(registry=None, *, disabled: list[str] | tuple = (), trace: bool = False) -> typer.Typer:
+    """Build the CLI: the commands of the plugins that ``disabled`` (``--disable-plugin``) and the environment
+    leave on. ``registry`` (a :class:`llavida_core.plugins.Registry`, for tests): its plugins' commands, and
+    the registry the commands use."""
+    from llavida_core.plugins import add_commands, make_plugin_manager
+
     app = typer.Typer(name="llavida", no_args_is_help=True, add_completion=False,
                       help="Vision-language models as trajectory planners (LLaViDA).",
                       pretty_exceptions_enable=False)
@@ -85,15 +74,42 @@ def make_app(registry=None) -> typer.Typer:
                                            help="Print llavida's version and exit.")):
         ctx.obj = AppState(disabled=list(disable_plugin), trace=trace_plugins, _registry=registry)
 
-    for module in COMMAND_MODULES:
-        importlib.import_module(module).register(app)
+    pm = registry.pm if registry is not None else make_plugin_manager(disabled=disabled, trace=trace or None)
+    add_commands(pm, app, command_names)
     return app
+
+
+def command_names(app: typer.Typer) -> list[str]:
+    """The names of ``app``'s commands and groups so far, as ``llavida --help`` lists them."""
+    def value(x):
+        return x.value if isinstance(x, DefaultPlaceholder) else x
+
+    names = [value(c.name) or typer.main.get_command_name(c.callback.__name__) for c in app.registered_commands]
+    names += [value(g.name) or value(g.typer_instance.info.name) for g in app.registered_groups]
+    return [n for n in names if n]
+
+
+def root_switches(argv: list[str]) -> tuple[list[str], bool]:
+    """``(--disable-plugin names, --trace-plugins)`` of the words before the command: the app's commands come
+    from the plugins, so the switches must be known before click parses the line (click still parses them)."""
+    disabled, trace, words = [], False, list(argv)
+    while words and words[0].startswith("-") and words[0] != "--":
+        word = words.pop(0)
+        if word == "--disable-plugin" and words:
+            disabled.append(words.pop(0))
+        elif word.startswith("--disable-plugin="):
+            disabled.append(word.partition("=")[2])
+        elif word == "--trace-plugins":
+            trace = True
+    return disabled, trace
 
 
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: usage errors are click's (exit 2); a UserError is one line, exit 2."""
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        make_app()(args=argv)
+        disabled, trace = root_switches(argv)
+        make_app(disabled=disabled, trace=trace)(args=argv)
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(err.exit_code)

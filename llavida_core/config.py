@@ -87,7 +87,11 @@ REPORTERS = Literal["azure_ml", "clearml", "codecarbon", "comet_ml", "dagshub", 
 
 
 class TrainCommon(_Strict):
-    """What SFT and TPO share: optimisation, batching, checkpoints."""
+    """What SFT and TPO share: optimisation, batching, checkpoints.
+
+    The one schema of a stage: its ``TrainingArguments`` (``training/trainers.py``, ``STAGE_ARGUMENTS``) take
+    the fields they share by name from here (``lr_vision``, ``lambda_weight``, ``beta``, ...), defaults
+    included."""
 
     lr_llm: float = Field(5e-7, gt=0, le=MAX_LR)
     lr_vision: float = Field(5e-8, ge=0, le=MAX_LR)
@@ -113,7 +117,7 @@ class TrainCommon(_Strict):
     save_total_limit: int = Field(3, ge=1, le=10000)
     logging_steps: int = Field(10, ge=1, le=MAX_STEPS)
     bf16: Literal["auto", True, False] = "auto"  # auto: on where the hardware has it, off on CPU
-    # auto: on for a full fine-tune on CUDA, off on CPU and for LoRA (trl_seam.gradient_checkpointing)
+    # auto: on for a full fine-tune on CUDA, off on CPU and for LoRA (trainers.gradient_checkpointing)
     gradient_checkpointing: Literal["auto", True, False] = "auto"
     # Loggers of the Trainer (transformers' report_to names: tensorboard, wandb, mlflow, ...); [] = none.
     report_to: list[REPORTERS] = []
@@ -348,6 +352,8 @@ def deep_merge(base: dict, over: dict) -> dict:
 
 
 _NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
 
 
 def parse_sets(items, flag: str = "--set") -> dict:

@@ -238,7 +238,7 @@ def data_digest(dataset_dir: Path) -> str:
     import hashlib
     import json
 
-    from llavida_core.evaluation.baselines import read_records
+    from llavida_core.data.dataset import read_records
 
     meta = read_json(dataset_dir / "metadata.json", "dataset metadata")
     h = hashlib.sha256(str(Path(meta.get("dataroot", "")).resolve()).encode())

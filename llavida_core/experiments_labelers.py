@@ -75,7 +75,7 @@ def _answer_actions(path: Path) -> dict[str, list | None]:
 def expert_scores(run_dir: Path, scored_dir: Path, row: dict, split: str, expert: Path | None) -> dict:
     """The row's labeler (from the metadata of ``run_dir``'s dataset) and its two scores against the expert
     labels; ``scored_dir``: the run whose answers the row shows (another row's, for one not trained)."""
-    from llavida_core.evaluation.baselines import read_records
+    from llavida_core.data.dataset import read_records
 
     dataset = run_dir / "dataset"
     described = read_json(dataset / "metadata.json", "dataset metadata").get("labeler") or {"name": "rule"}

@@ -1,13 +1,14 @@
 """Hook specifications of llavida. This file only grows: never rename or drop a hook.
 
-Every hook receives a ``register`` callback (the llm pattern). Call it once per object::
+Every hook of a kind receives a ``register`` callback (the llm pattern). Call it once per object::
 
     @hookimpl
     def register_backbones(register):
         register(MyBackbone())
 
-Register cheap spec objects: import torch / transformers inside their loader methods, since every CLI
-call imports every plugin module.
+``register_commands(cli)`` receives the Typer app instead. Register cheap spec objects and commands: import
+torch / transformers inside their loader methods and command bodies, since every CLI call (``--help`` too)
+imports every plugin module.
 """
 
 import pluggy
@@ -44,6 +45,15 @@ def register_rewards(register):
 @hookspec
 def register_labelers(register):
     """Register :class:`llavida_core.labeler.MetaActionLabeler` objects (kind ``labeler``)."""
+
+
+@hookspec
+def register_commands(cli):
+    """Add commands to the Typer app ``cli`` (``cli.command(NAME)(fn)``, ``cli.add_typer(group, name=NAME)``).
+
+    Called while the app is built, before the command line is parsed (the core plugin adds the built-in
+    commands). Not a kind: nothing goes into the registry; a command reads it with
+    ``llavida_core.cli.get_registry(ctx)``."""
 
 
 # kind -> hook name; the registry walks this table, so a new kind is one line here, one in KIND_TYPES, and its

@@ -17,21 +17,16 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ValidationError
 
 from llavida_core.answer import LATERAL, LONGITUDINAL
 from llavida_core.errors import UserError, brief_repr
+from llavida_core.plugin_options import NoOptions
 
 WINDOW_KEYFRAMES = 7  # the current keyframe and the six after it (2 Hz, 3 s)
 STEPS_PER_INTERVAL = 2  # keyframes per 1-s interval
 N_INTERVALS = 3
 DEFAULT_ACTION = ("STRAIGHT", "MAINTAIN")  # what a window without any pose after its start repeats first
-
-
-class NoOptions(BaseModel):
-    """The options of a labeler that takes none."""
-
-    model_config = ConfigDict(extra="forbid")
 
 
 @dataclass(frozen=True)

@@ -7,12 +7,16 @@ prompt. Selection of critical objects within L(v) = L0 + kappa * |v| is shared h
 from __future__ import annotations
 
 import abc
+import copy
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
+from pydantic import BaseModel
 
+from llavida_core.errors import UserError
 from llavida_core.guard import MAX_COORD_M, MAX_SPEED_MPS, check_array, check_text
+from llavida_core.plugin_options import NoOptions, validate_options
 
 DEFAULT_L0_M = 20.0  # base radius (m); documented default, see docs/data-format.md
 DEFAULT_KAPPA_S = 1.5  # radius growth per m/s of ego speed (s)
@@ -37,8 +41,41 @@ class ObjectState:
 
 
 class PerceptionProvider(abc.ABC):
+    """A perception provider. Register a cheap, unconfigured instance (read files inside :meth:`objects`);
+    ``settings`` holds the parsed options of a configured one. A build gets it from
+    ``Registry.perception(name, options, source)``: :meth:`with_source` for ``NAME:SOURCE``, then
+    :meth:`parse_options` and :meth:`configure`."""
+
     name: ClassVar[str]
     provides_future: ClassVar[bool] = False
+    options: ClassVar[type[BaseModel]] = NoOptions  # extra="forbid"; listed by `llavida plugins list --json`
+    settings: BaseModel | None = None
+
+    def parse_options(self, options: dict | BaseModel | None) -> BaseModel:
+        """``options`` (``perception_options``) validated by :attr:`options` on top of this provider's settings
+        (those :meth:`with_source` gave); a bad one is a one-line UserError naming the provider and the option."""
+        return validate_options(self.options, options, f"perception {self.name}:", self.settings)
+
+    def configure(self, settings: BaseModel) -> PerceptionProvider:
+        """A copy of this provider with ``settings``; override it when the provider holds state (caches) that a
+        copy must not share."""
+        bound = copy.copy(self)
+        bound.settings = settings
+        return bound
+
+    def with_source(self, source: str) -> PerceptionProvider:
+        """This provider reading ``source`` (``--perception NAME:SOURCE``, e.g. a detections file), configured;
+        a provider that takes one overrides this."""
+        raise UserError(f"perception provider {self.name!r} takes no source (got {f'{self.name}:{source}'!r})")
+
+    @property
+    def source(self) -> str | None:
+        """What dataset metadata records as the perception (None: the name it was chosen by)."""
+        return None
+
+    def describe(self) -> dict | None:
+        """Provenance for dataset metadata (a file and its digest, the options), or None."""
+        return None
 
     @abc.abstractmethod
     def objects(self, context: Any, sample_token: str) -> list[ObjectState]:

@@ -65,11 +65,37 @@ class Registry:
     def backbone(self, name: str):
         return self.get("backbone", name)
 
-    def perception(self, name: str):
-        return self.get("perception", name)
+    def perception(self, name: str, options: dict | None = None, source: str | None = None):
+        """The perception provider ``name`` reading ``source`` (``NAME:SOURCE``; a provider that takes none:
+        one-line UserError) and configured with ``options``, parsed once here by its own options class."""
+        provider = self.get("perception", name)
+        if source:
+            provider = self._plugin_call("perception", name, "with_source", provider.with_source, source)
+        settings = provider.parse_options(options)
+        return self._plugin_call("perception", name, "configure", provider.configure, settings)
 
-    def reward(self, name: str):
-        return self.get("reward", name)
+    def reward(self, name: str, options: dict | None = None):
+        """The reward ``name`` configured with ``options`` (a ``rewards`` term's), parsed once here by its own
+        options class (a bad option: one-line UserError)."""
+        reward = self.get("reward", name)
+        return self._plugin_call("reward", name, "configure", reward.configure, reward.parse_options(options))
+
+    def _plugin_call(self, kind: str, name: str, method: str, call, *args):
+        """``call(*args)``, a method of a registered object: its own UserError as it is; any other exception, or
+        a result that is no ``kind``, is one line naming the plugin (a third party's bug, not a traceback)."""
+        from llavida_core.errors import UserError
+
+        where = f"{kind} {name!r} (plugin {self.plugin_of(kind, name)!r})"
+        try:
+            result = call(*args)
+        except UserError:
+            raise
+        except Exception as err:
+            raise PluginError(f"{where}: {method}() raised {error_summary(err)}") from err
+        base = kind_type(kind)
+        if not isinstance(result, base):
+            raise PluginError(f"{where}: {method}() returned {brief_repr(result)}; expected a {base.__name__}")
+        return result
 
     def template(self, name: str):
         return self.get("template", name)
@@ -86,14 +112,14 @@ class Registry:
     def backbone_options(self, backbone, options: dict | None = None):
         """A backbone's load options (``backbone_options`` of a run config) with the tiler and the chat template
         looked up here by name, so that those registered by any plugin can be chosen (UserError naming what is
-        wrong)."""
+        wrong). Parsed again with the objects, so checks that need the tiler (a pixel budget) see every one."""
         parsed = backbone.parse_options(dict(options or {}))
         update = {}
         if isinstance(parsed.tiler, str):
             update["tiler"] = self.tiler(parsed.tiler)
         if isinstance(parsed.template, str):
             update["template"] = self.template(parsed.template)
-        return parsed.model_copy(update=update) if update else parsed
+        return backbone.parse_options({**dict(options or {}), **update}) if update else parsed
 
 
 def _plugin_version(pm: pluggy.PluginManager, plugin: object) -> str | None:
@@ -278,3 +304,51 @@ def _env_modules(pm: pluggy.PluginManager, names: list[str]) -> list[tuple[objec
 def load_registry(**kwargs) -> Registry:
     """Plugin manager + everything its plugins registered."""
     return _collect(make_plugin_manager(**kwargs))
+
+
+CORE_PLUGIN = "core"
+COMMANDS_HOOK = "register_commands"
+
+
+def add_commands(pm: pluggy.PluginManager, cli: Any, command_names) -> None:
+    """Each plugin's ``register_commands(cli)``, one at a time: the core plugin first (the built-in commands,
+    added even where the switches leave core out, since they are the CLI itself), then the others by name.
+
+    A hook that raises, or a command name taken already, is one line naming the plugin. ``command_names(cli)``
+    lists the names ``cli`` holds so far (the CLI's reader: this module knows no typer)."""
+    plugins = sorted(((pm.get_name(p), p) for p in pm.get_plugins()), key=lambda i: (i[0] != CORE_PLUGIN, i[0]))
+    implemented = {id(impl.plugin) for impl in getattr(pm.hook, COMMANDS_HOOK).get_hookimpls()}
+    calls = [] if any(name == CORE_PLUGIN for name, _ in plugins) else [(CORE_PLUGIN, _core_commands)]
+    for name, plugin in plugins:
+        if id(plugin) in implemented:  # through pluggy, so tracing sees it
+            others = [p for n, p in plugins if n != name]
+            calls.append((name, pm.subset_hook_caller(COMMANDS_HOOK, remove_plugins=others)))
+        elif hasattr(plugin, COMMANDS_HOOK):
+            raise PluginError(f"plugin {name!r} defines {COMMANDS_HOOK} without @hookimpl (from "
+                              f"llavida_core.hookspecs){_skip_hint(name)}")
+    owners: dict[str, str] = {}
+    for name, call in calls:
+        try:
+            call(cli=cli)
+        except PluginError:
+            raise
+        except Exception as err:  # a plugin's bug: one line naming it, not a traceback
+            raise PluginError(f"plugin {name!r}: hook {COMMANDS_HOOK} raised {error_summary(err)}"
+                              f"{_skip_hint(name)}") from err
+        names = list(command_names(cli))
+        twice = sorted({n for n in names if names.count(n) > 1})
+        if twice:
+            raise PluginError(f"command {twice[0]!r} is registered twice: by plugin "
+                              f"{owners.get(twice[0], name)!r} and by plugin {name!r}{_skip_hint(name)}")
+        owners.update({n: name for n in names if n not in owners})
+
+
+def _core_commands(cli: Any) -> None:
+    """The core plugin's commands where the switches leave core out (its module imported for them alone)."""
+    import importlib.metadata
+
+    found = list(importlib.metadata.entry_points(group=ENTRY_POINT_GROUP, name=CORE_PLUGIN))
+    if not found:
+        raise PluginError(f"the core plugin (entry point {CORE_PLUGIN!r} of group {ENTRY_POINT_GROUP!r}) is not "
+                          f"installed; install llavida (pip install -e .)")
+    getattr(found[0].load(), COMMANDS_HOOK)(cli=cli)

@@ -8,13 +8,16 @@ reward is a weighted sum of plugins (``rewards: [{name: l2, weight: 1.0}, {name:
 from __future__ import annotations
 
 import abc
+import copy
 import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from llavida_core.answer import ParsedAnswer
+from llavida_core.plugin_options import NoOptions, validate_options
 
 
 @dataclass
@@ -31,21 +34,29 @@ class Target:
 
 
 class Reward(abc.ABC):
+    """A reward. Register a cheap, unconfigured instance; ``settings`` holds the parsed options of a configured
+    one. A run gets it from ``Registry.reward(name, options)``: :meth:`parse_options`, then :meth:`configure`."""
+
     name: ClassVar[str]
     needs_occupancy: ClassVar[bool] = False
     needs_map: ClassVar[bool] = False  # the sample's map GT (boundary lines, drivable area) in ``Target.map``
+    options: ClassVar[type[BaseModel]] = NoOptions  # extra="forbid"; listed by `llavida plugins list --json`
+    settings: BaseModel | None = None
 
     @abc.abstractmethod
     def score(self, answer: ParsedAnswer, target: Target) -> float | None:
         """Reward of one answer (higher is better); ``None`` when it cannot be scored (e.g. no trajectory)."""
 
-    def configure(self, options: dict) -> Reward:
-        """This reward with ``options`` (a ``rewards`` term's ``options``); none are accepted by default."""
-        if options:
-            from llavida_core.errors import UserError
+    def parse_options(self, options: dict | BaseModel | None) -> BaseModel:
+        """A ``rewards`` term's ``options`` validated by :attr:`options`; a bad one is a one-line UserError
+        naming the reward and the option."""
+        return validate_options(self.options, options, f"rewards: {self.name}")
 
-            raise UserError(f"rewards: {self.name} takes no options, got {', '.join(sorted(options))}")
-        return self
+    def configure(self, settings: BaseModel) -> Reward:
+        """A copy of this reward that scores with ``settings`` (the registered one stays as it is)."""
+        bound = copy.copy(self)
+        bound.settings = settings
+        return bound
 
 
 class L2Reward(Reward):
@@ -66,6 +77,23 @@ class L2Reward(Reward):
         return None if d is None else -d
 
 
+class CollisionOptions(BaseModel):
+    """Options of the ``collision`` reward."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    protocol: str = Field("uniad", description="the occupancy rule: uniad or stp3")
+
+    @field_validator("protocol")
+    @classmethod
+    def _known(cls, protocol: str) -> str:
+        from llavida_core.evaluation.metrics import PROTOCOLS
+
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"must be one of {', '.join(PROTOCOLS)}, not {protocol!r}")
+        return protocol
+
+
 class CollisionReward(Reward):
     """Minus the share of the 6 planned steps whose ego box hits GT occupancy, by the evaluator's own test
     (``llavida_core.evaluation.metrics.per_sample``: steps where the GT box itself collides do not count).
@@ -73,21 +101,15 @@ class CollisionReward(Reward):
 
     name = "collision"
     needs_occupancy = True
+    options = CollisionOptions
 
     def __init__(self, protocol: str = "uniad"):
         self.protocol = protocol
 
-    def configure(self, options):
-        from llavida_core.errors import UserError
-        from llavida_core.evaluation.metrics import PROTOCOLS
-
-        bad = sorted(set(options) - {"protocol"})
-        if bad:
-            raise UserError(f"rewards: collision has no option {bad[0]!r} (known: protocol)")
-        protocol = options.get("protocol", self.protocol)
-        if protocol not in PROTOCOLS:
-            raise UserError(f"rewards: collision protocol must be one of {', '.join(PROTOCOLS)}, not {protocol!r}")
-        return CollisionReward(protocol)
+    def configure(self, settings: CollisionOptions) -> CollisionReward:
+        bound = super().configure(settings)
+        bound.protocol = settings.protocol
+        return bound
 
     def score(self, answer, target):
         from llavida_core.evaluation.metrics import per_sample
@@ -170,28 +192,8 @@ class ComposedReward:
         return None if s is None else -s
 
 
-def _configured(registry, name: str, options: dict | None) -> tuple[Reward, str | None]:
-    """The registered reward ``name`` with ``options`` (None: as registered) and its plugin; a ``configure`` that
-    raises or returns no Reward is one line naming the plugin."""
-    from llavida_core.errors import PluginError, UserError, brief_repr, error_summary
-
-    reward, plugin = registry.reward(name), registry.plugin_of("reward", name)
-    if options is None:
-        return reward, plugin
-    where = f"reward {name!r} (plugin {plugin!r})"
-    try:
-        configured = reward.configure(options)
-    except UserError:
-        raise  # already the plugin's own one-line answer to bad options
-    except Exception as err:
-        raise PluginError(f"{where}: configure() raised {error_summary(err)}") from err
-    if not isinstance(configured, Reward):
-        raise PluginError(f"{where}: configure() returned {brief_repr(configured)}; expected a Reward")
-    return configured, plugin
-
-
 def compose(registry, terms, default: str = "l2") -> ComposedReward:
     """The run's reward from the config's ``rewards`` terms (``[]``: ``default`` alone, weight 1)."""
     chosen = [(default, 1.0, None)] if not terms else [(t.name, float(t.weight), dict(t.options)) for t in terms]
-    configured = [(_configured(registry, name, options), weight) for name, weight, options in chosen]
-    return ComposedReward([(r, w) for (r, _), w in configured], [p for (_, p), _ in configured])
+    return ComposedReward([(registry.reward(name, options), weight) for name, weight, options in chosen],
+                          [registry.plugin_of("reward", name) for name, _, _ in chosen])

@@ -1,23 +1,36 @@
-"""The backbone conformance suite: checks every backbone plugin must pass offline, on its ``test`` preset.
+"""The conformance kit: checks every backbone, reward and perception plugin must pass offline.
 
-Shipped for plugin authors (as scikit-learn ships ``check_estimator``). Each ``check_*`` function takes a
-:class:`~llavida_core.backbone.Backbone` and a built :class:`~llavida_core.backbone.LoadedBackbone` (and a
-scratch directory where it writes), and raises AssertionError on a violation. Our own tests run them over
-every registered backbone (``tests/test_backbones_conformance.py``) and over a fourth backbone from a test
-package (``tests/test_backbones_fourth.py``); a third-party plugin's test is one line::
+Shipped for plugin authors (as scikit-learn ships ``check_estimator``). Each backbone ``check_*`` function
+takes a :class:`~llavida_core.backbone.Backbone` and a built :class:`~llavida_core.backbone.LoadedBackbone`
+(its ``test`` preset; and a scratch directory where it writes), and raises AssertionError on a violation. Our
+own tests run them over every registered backbone (``tests/test_backbones_conformance.py``) and over a fourth
+backbone from a test package (``tests/test_backbones_fourth.py``); a third-party plugin's test is one line::
 
     from llavida_core.testing import run_all
 
     def test_my_backbone_conforms(tmp_path):
         run_all(MyBackbone(), tmp_path)
+
+Rewards and perception providers have theirs (:func:`check_reward`, :func:`check_perception`: the declared
+options, ``parse_options``, ``configure``, the scores, the objects). :func:`parametrize_with_checks` makes one
+pytest item per check of each plugin (``tests/test_plugin_checks.py`` runs it over the built-in ones)::
+
+    from llavida_core.testing import parametrize_with_checks
+
+    @parametrize_with_checks([MyReward(), MyBackbone()])
+    def test_my_plugins(plugin, check):
+        check(plugin)
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel
 
 from llavida_core.answer import (
     SPAN_META,
@@ -32,7 +45,9 @@ from llavida_core.answer import (
     parse_answer,
 )
 from llavida_core.backbone import Backbone, Encoded, LoadedBackbone
+from llavida_core.perception import PerceptionProvider, check_objects
 from llavida_core.prompts import CAMERA_ORDER
+from llavida_core.reward import Reward, Target
 
 IMAGE_SIZES = ((56, 84), (84, 112), (112, 56), (56, 56), (84, 84), (112, 112))  # (height, width), tiny on purpose
 TRAJECTORY = [(0.05, 2.10), (0.12, 4.31), (0.20, 6.58), (0.31, 8.92), (0.45, 11.30), (0.62, 13.75)]
@@ -376,3 +391,282 @@ def run_all(backbone: Backbone, tmp: Path, loaded: LoadedBackbone | None = None)
         check(backbone, loaded)
     for check in DIRECTORY_CHECKS:
         check(backbone, loaded, Path(tmp) / check.__name__)
+
+
+# ---------------------------------------------------------------- rewards and perception providers
+UNKNOWN_OPTION = "no_such_option_xyz"  # an option no plugin declares
+
+
+def _refused(call, *needles: str) -> str:
+    """The one-line UserError ``call()`` raises, which must name every one of ``needles``."""
+    from llavida_core.errors import UserError
+
+    try:
+        call()
+    except UserError as err:
+        text = str(err)
+        assert "\n" not in text, f"a UserError is one line: {text!r}"
+        missing = [n for n in needles if n not in text]
+        assert not missing, f"{text!r} does not name {missing}"
+        return text
+    raise AssertionError(f"no UserError naming {list(needles)}")
+
+
+def _check_options_class(obj) -> None:
+    """``obj.options``: a strict pydantic class (a typo in a config is refused) with a JSON schema (listed)."""
+    options = obj.options
+    assert isinstance(options, type) and issubclass(options, BaseModel), \
+        f"{obj.name}: `options` must be a pydantic BaseModel class, not {options!r}"
+    assert options.model_config.get("extra") == "forbid", f"{obj.name}: options need extra='forbid'"
+    assert isinstance(options.model_json_schema(), dict)
+
+
+def _check_parse(obj, options: dict | None) -> None:
+    parsed = obj.parse_options(options or {})
+    assert isinstance(parsed, obj.options), f"parse_options returned {type(parsed).__name__}"
+    _refused(lambda: obj.parse_options({**(options or {}), UNKNOWN_OPTION: 1}), obj.name, UNKNOWN_OPTION)
+
+
+def _check_configure(obj, base: type, options: dict | None):
+    """``configure(parse_options(options))``: a new object of the kind, same name, holding the settings; the
+    registered object is left as it was (it is configured again for every run). Returns the configured one."""
+    before = obj.settings
+    settings = obj.parse_options(options or {})
+    configured = obj.configure(settings)
+    assert isinstance(configured, base), f"configure returned {type(configured).__name__}, not a {base.__name__}"
+    assert configured is not obj, "configure must return a copy, not the registered object"
+    assert configured.name == obj.name
+    assert configured.settings == settings, "a configured object holds its parsed options in `settings`"
+    assert obj.settings is before, "configure changed the registered object's settings"
+    return configured
+
+
+def check_reward_declaration(reward: Reward) -> None:
+    """A Reward with a string name, boolean ``needs_occupancy`` / ``needs_map`` and a strict options class."""
+    assert isinstance(reward, Reward), f"{reward!r} is not a llavida_core.reward.Reward"
+    assert isinstance(reward.name, str) and reward.name, "a reward needs a string `name`"
+    assert isinstance(reward.needs_occupancy, bool) and isinstance(reward.needs_map, bool)
+    _check_options_class(reward)
+
+
+def check_reward_options(reward: Reward, options: dict | None = None) -> None:
+    """``parse_options`` gives an instance of ``options``; an unknown option is one line naming reward and option."""
+    _check_parse(reward, options)
+
+
+def check_reward_configure(reward: Reward, options: dict | None = None) -> None:
+    """``configure(settings)`` returns a configured copy; the registered reward is unchanged."""
+    _check_configure(reward, Reward, options)
+
+
+def reward_target(reward: Reward) -> Target:
+    """A sample for a reward: the kit's trajectory as GT, empty occupancy of both protocols when the reward
+    ``needs_occupancy``, no map (a sample without one) when it ``needs_map``."""
+    from llavida_core.evaluation.metrics import PROTOCOLS
+
+    occupancy = {p: np.zeros((6, 200, 25), dtype=np.uint8) for p in PROTOCOLS} if reward.needs_occupancy else {}
+    return Target(np.asarray(TRAJECTORY, dtype=np.float64), np.ones((6, 2)), occupancy=occupancy)
+
+
+def check_reward_score(reward: Reward, options: dict | None = None, target: Target | None = None) -> None:
+    """Each answer (reasoned, direct, unparsable) scores a finite float or None, the same twice, and scoring
+    changes neither the answer nor the target."""
+    configured = reward.configure(reward.parse_options(options or {}))
+    target = target if target is not None else reward_target(configured)
+    kept = (target.gt_traj.copy(), target.gt_mask.copy(), {k: v.copy() for k, v in target.occupancy.items()})
+    for text in (answer(), answer(direct=True), "no trajectory here"):
+        parsed = parse_answer(text)
+        traj = None if parsed.trajectory is None else parsed.trajectory.copy()
+        value = configured.score(parsed, target)
+        if value is not None:
+            assert not isinstance(value, (bool, np.bool_)) and isinstance(value, (int, float, np.integer,
+                                                                                   np.floating)), value
+            assert np.isfinite(float(value)), f"{reward.name} scored {value} for {text[:30]!r}"
+        again = configured.score(parse_answer(text), target)
+        assert again == value, f"{reward.name} scored the same answer {value} then {again}"
+        assert traj is None or np.array_equal(traj, parsed.trajectory), "score changed the answer's trajectory"
+    assert np.array_equal(kept[0], target.gt_traj) and np.array_equal(kept[1], target.gt_mask), \
+        "score changed the target's GT"
+    assert all(np.array_equal(v, target.occupancy[k]) for k, v in kept[2].items()), "score changed the occupancy"
+
+
+REWARD_CHECKS = (check_reward_declaration, check_reward_options, check_reward_configure, check_reward_score)
+
+
+def check_reward(reward: Reward, options: dict | None = None, target: Target | None = None) -> None:
+    """Every reward check on ``reward`` (``options``: those to configure it with; ``target``: a sample to score,
+    by default :func:`reward_target`)."""
+    for check in REWARD_CHECKS:
+        check(reward, **_accepted(check, {"options": options, "target": target}))
+
+
+def check_perception_declaration(provider: PerceptionProvider) -> None:
+    """A PerceptionProvider with a string name, a boolean ``provides_future`` and a strict options class."""
+    assert isinstance(provider, PerceptionProvider), f"{provider!r} is not a PerceptionProvider"
+    assert isinstance(provider.name, str) and provider.name, "a perception provider needs a string `name`"
+    assert isinstance(provider.provides_future, bool)
+    _check_options_class(provider)
+
+
+def check_perception_options(provider: PerceptionProvider, options: dict | None = None) -> None:
+    """``parse_options`` gives an instance of ``options``; an unknown option is one line naming both."""
+    _check_parse(provider, options)
+
+
+def check_perception_configure(provider: PerceptionProvider, options: dict | None = None) -> None:
+    """``configure(settings)`` returns a configured copy; the registered provider is unchanged."""
+    _check_configure(provider, PerceptionProvider, options)
+
+
+def check_perception_source(provider: PerceptionProvider) -> None:
+    """``with_source(path)`` (``--perception NAME:PATH``) is a configured copy of the same name reading it, or,
+    for a provider that takes no source, a one-line UserError naming the provider (reading waits for
+    ``objects``: the path need not exist yet)."""
+    from llavida_core.errors import UserError
+
+    before = provider.settings
+    try:
+        sourced = provider.with_source("no_such_dir/source.json")
+    except UserError as err:
+        assert "\n" not in str(err) and provider.name in str(err), f"not one line naming the provider: {err}"
+        return
+    assert isinstance(sourced, PerceptionProvider) and sourced is not provider and sourced.name == provider.name
+    assert provider.settings is before, "with_source changed the registered provider's settings"
+
+
+def _resolved(value):
+    return value() if callable(value) else value
+
+
+def check_perception_objects(provider: PerceptionProvider, sample, options: dict | None = None,
+                             source=None) -> None:
+    """On real keyframes: ``sample`` is ``(context, sample_tokens)`` or a function returning it (built when the
+    check runs), ``source`` a path or a function returning one. The objects pass
+    :func:`~llavida_core.perception.check_objects`, carry a future exactly when ``provides_future``, are the
+    same from a second call and from a fresh copy; ``source`` and ``describe()`` are what metadata can hold."""
+    import json
+
+    context, tokens = _resolved(sample)
+    source = _resolved(source)
+
+    def configured():
+        p = provider.with_source(str(source)) if source else provider
+        return p.configure(p.parse_options(options or {}))
+
+    p, fresh = configured(), configured()
+    seen = 0
+    for token in tokens:
+        objs = check_objects(p.objects(context, token), f"perception {p.name!r}: sample {token}")
+        seen += len(objs)
+        futures = {o.future_bev is not None and o.future_mask is not None for o in objs}
+        assert futures <= {p.provides_future}, f"{p.name}: objects with a future must match provides_future"
+        for other in (p.objects(context, token), fresh.objects(context, token)):
+            same = [o.track_id for o in other] == [o.track_id for o in objs] and all(
+                np.array_equal(a.position_bev, b.position_bev) for a, b in zip(objs, other))
+            assert same, f"{p.name}: sample {token} gave other objects the second time"
+    assert seen, "the sample's keyframes gave no objects: nothing was checked"
+    assert p.source is None or isinstance(p.source, str)
+    details = p.describe()
+    assert details is None or isinstance(details, dict)
+    json.dumps(details)
+
+
+PERCEPTION_CHECKS = (check_perception_declaration, check_perception_options, check_perception_configure,
+                     check_perception_source)
+
+
+def check_perception(provider: PerceptionProvider, sample=None, options: dict | None = None, source=None) -> None:
+    """Every perception check on ``provider``; those on objects only with a ``sample`` (see
+    :func:`check_perception_objects`)."""
+    given = {"sample": sample, "options": options, "source": source}
+    for check in PERCEPTION_CHECKS + ((check_perception_objects,) if sample is not None else ()):
+        check(provider, **_accepted(check, given))
+
+
+# ---------------------------------------------------------------- one pytest item per check
+def _accepted(check, kwargs: dict) -> dict:
+    """The ``kwargs`` ``check`` takes (the checks of a kind take different subsets)."""
+    import inspect
+
+    names = set(inspect.signature(check).parameters)
+    return {k: v for k, v in kwargs.items() if k in names}
+
+
+@dataclass(frozen=True)
+class Check:
+    """One check bound to its arguments: ``check(plugin)`` runs it, ``name`` is its part of the test id."""
+
+    name: str
+    func: Callable
+    kwargs: dict = field(default_factory=dict)
+
+    def __call__(self, plugin) -> None:
+        self.func(plugin, **self.kwargs)
+
+
+def _bound(checks, kwargs: dict) -> list[Check]:
+    used = {k for check in checks for k in _accepted(check, kwargs)}
+    unknown = sorted(set(kwargs) - used)
+    if unknown:
+        raise TypeError(f"no check takes {', '.join(unknown)}")
+    return [Check(c.__name__, c, _accepted(c, kwargs)) for c in checks]
+
+
+def _backbone_checks(backbone: Backbone) -> list[Check]:
+    """The backbone checks on one ``test`` preset, built by the first check that runs and shared."""
+    import tempfile
+
+    built: list[LoadedBackbone] = []
+
+    def loaded() -> LoadedBackbone:
+        if not built:
+            built.append(backbone.preset("test"))
+        return built[0]
+
+    def simple(b, check, args=()):
+        check(b, loaded(), *args)
+
+    def directory(b, check):
+        with tempfile.TemporaryDirectory() as tmp:
+            check(b, loaded(), Path(tmp))
+
+    out = [Check(f"{check_forward_backward.__name__}(n_images={n})", simple,
+                 {"check": check_forward_backward, "args": (n,)}) for n in (1, 6)]
+    out += [Check(c.__name__, simple, {"check": c}) for c in SIMPLE_CHECKS[1:]]
+    return out + [Check(c.__name__, directory, {"check": c}) for c in DIRECTORY_CHECKS]
+
+
+def checks(plugin, **kwargs) -> list[Check]:
+    """The checks of ``plugin``'s kind (a Backbone, a Reward or a PerceptionProvider), each bound to ``kwargs``
+    (reward: ``options``, ``target``; perception: ``options``, ``source``, ``sample``, which adds the checks on
+    objects)."""
+    if isinstance(plugin, Backbone):
+        if kwargs:
+            raise TypeError(f"no backbone check takes {', '.join(sorted(kwargs))}")
+        return _backbone_checks(plugin)
+    if isinstance(plugin, Reward):
+        return _bound(REWARD_CHECKS, kwargs)
+    if isinstance(plugin, PerceptionProvider):
+        data = (check_perception_objects,) if "sample" in kwargs else ()
+        return _bound(PERCEPTION_CHECKS + data, kwargs)
+    raise TypeError(f"no checks for {type(plugin).__name__}: give a Backbone, a Reward or a PerceptionProvider")
+
+
+def parametrize_with_checks(plugins):
+    """A ``pytest.mark.parametrize`` over ``(plugin, check)``, one test item per check of each plugin, with ids
+    ``NAME-CHECK`` (scikit-learn's ``parametrize_with_checks``). An entry is a plugin object or
+    ``(plugin, kwargs)`` for :func:`checks`::
+
+        @parametrize_with_checks([MyReward(), (MyDetector(), {"sample": my_sample})])
+        def test_my_plugins(plugin, check):
+            check(plugin)
+    """
+    import pytest
+
+    pairs, ids = [], []
+    for entry in plugins:
+        plugin, kwargs = entry if isinstance(entry, tuple) else (entry, {})
+        for check in checks(plugin, **kwargs):
+            pairs.append((plugin, check))
+            ids.append(f"{plugin.name}-{check.name}")
+    return pytest.mark.parametrize("plugin, check", pairs, ids=ids)

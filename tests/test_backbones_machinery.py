@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from llavida_core.backbone import ModuleKeys
+from llavida_core.backbone import BackboneOptions, ModuleKeys
 from llavida_core.backbones import tokenizer as bpe
 from llavida_core.backbones.encoding import collate, count_images, split_conversation
 from llavida_core.backbones.loading import build_on_meta, count_parameters, resolve_source
@@ -64,10 +64,18 @@ def test_tiler_token_budget():
     assert tiler_token_budget(Tiler(name="g3", grid=(3, 3), pool=3), 81) == 81
 
 
-def test_resolve_tiler_unknown_name_lists_known():
-    assert resolve_tiler("identity") is IDENTITY_TILER
+def test_tilers_are_looked_up_by_name_only_in_the_registry():
+    from llavida_core.plugins import load_registry
+
+    grid = Tiler(name="g3", grid=(3, 3), pool=3)
+    assert resolve_tiler(grid) is grid and resolve_tiler(BackboneOptions().tiler) is PAPER_TILER  # the default
+    with pytest.raises(UserError, match=r"'identity' is a name; .*through the plugin registry"):
+        resolve_tiler("identity")  # no second table of tilers beside the registry's
+    reg = load_registry()
+    assert reg.backbone_options(reg.backbone("qwen25vl"), {"tiler": "identity"}).tiler is IDENTITY_TILER
+    assert reg.tiler(PAPER_TILER.name) is PAPER_TILER  # the core plugin registers the built-in ones
     with pytest.raises(UserError, match=r"unknown tiler 'nope'; known: anyres_2x2_pool2, identity"):
-        resolve_tiler("nope")
+        reg.tiler("nope")
 
 
 def test_avg_pool_grid_matches_a_manual_computation():

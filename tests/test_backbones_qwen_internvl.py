@@ -27,7 +27,7 @@ def _msgs(n=1):
 def test_qwen_processor_token_count_matches_inspect(reg, tiler, tokens):
     """The preset's real processor, given a nuScenes-size image, yields the count inspect computes."""
     qwen = reg.backbone("qwen25vl")
-    loaded = qwen.preset("test", options={"tiler": tiler})
+    loaded = qwen.preset("test", options=reg.backbone_options(qwen, {"tiler": tiler}))
     enc = loaded.encode(_msgs(), [_nuscenes_image()])
     image_id = loaded.tokenizer.convert_tokens_to_ids("<|image_pad|>")
     assert int((enc.inputs["input_ids"] == image_id).sum()) == tokens
@@ -40,7 +40,7 @@ def test_qwen_processor_token_count_matches_inspect(reg, tiler, tokens):
 @pytest.mark.parametrize("tiler, tiles", [("anyres_2x2_pool2", 5), ("identity", 1)])
 def test_internvl_processor_tiles_2x2_plus_thumbnail(reg, tiler, tiles):
     internvl = reg.backbone("internvl")
-    loaded = internvl.preset("test", options={"tiler": tiler})
+    loaded = internvl.preset("test", options=reg.backbone_options(internvl, {"tiler": tiler}))
     enc = loaded.encode(_msgs(), [_nuscenes_image()])
     assert enc.inputs["pixel_values"].shape[0] == tiles  # 2x2 grid + the whole image as thumbnail
     per_tile = loaded.processor.image_seq_length
@@ -122,7 +122,9 @@ def test_options_are_validated(reg):
     with pytest.raises(UserError, match="option colour"):
         qwen.preset("test", options={"colour": "red"})
     with pytest.raises(UserError, match="unknown tiler 'tiles9'"):
-        qwen.preset("test", options={"tiler": "tiles9"})
+        reg.backbone_options(qwen, {"tiler": "tiles9"})
+    with pytest.raises(UserError, match="'identity' is a name; .*Registry.backbone_options"):
+        qwen.preset("test", options={"tiler": "identity"})  # a name is looked up in the registry only
     with pytest.raises(UserError, match="unknown preset 'huge'.*known: test, tiny"):
         qwen.preset("huge")
     assert qwen.options().trust_remote_code is False

@@ -7,7 +7,7 @@ import pytest
 
 from llavida_core.cli import main
 from llavida_core.errors import UserError
-from llavida_core.evaluation import per_sample, stats
+from llavida_core.evaluation import per_sample
 from llavida_core.experiments_intervals import intervals, markdown, reference_rows
 
 

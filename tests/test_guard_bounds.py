@@ -102,9 +102,9 @@ def _schemas():
     for name in registry.names("backbone"):
         out[f"backbone {name} options"] = registry.backbone(name).options
     for name in registry.names("perception"):
-        options = getattr(registry.perception(name), "options", None)
-        if isinstance(options, BaseModel):
-            out[f"perception {name} options"] = type(options)
+        out[f"perception {name} options"] = registry.get("perception", name).options
+    for name in registry.names("reward"):
+        out[f"reward {name} options"] = registry.get("reward", name).options
     for name in registry.names("labeler"):
         out[f"labeler {name} options"] = registry.get("labeler", name).options
     return out

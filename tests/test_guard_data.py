@@ -174,7 +174,7 @@ def test_a_third_party_provider_planting_markup_fails_the_build(synth_root, tmp_
             return [_object(cls=f"car. {POISON}")]
 
     class Registry:
-        def perception(self, name):
+        def perception(self, name, options=None, source=None):
             return Evil()
 
         def labeler(self, name, options=None):

@@ -8,6 +8,7 @@ and --disable-plugin switching off a plugin that fails at import (docs/guarantee
 
 from __future__ import annotations
 
+import re
 import sys
 import textwrap
 import types
@@ -15,6 +16,7 @@ import types
 import numpy as np
 import pytest
 from data_fixtures import run_cli, synth_root  # noqa: F401  (session fixture)
+from pydantic import BaseModel, ConfigDict
 
 from llavida_core.answer import parse_answer
 from llavida_core.errors import PluginError, UserError
@@ -133,8 +135,16 @@ def test_an_object_of_the_wrong_type_is_refused_at_registration(hook_name, obj, 
 
 
 # ---------------------------------------------------------------- rewards
+class _OddOptions(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    fail: bool = False
+    returns: float | None = None
+
+
 class _Returns(Reward):
     name = "odd"
+    options = _OddOptions
 
     def __init__(self, value=None, error=None):
         self.value, self.error = value, error
@@ -144,10 +154,10 @@ class _Returns(Reward):
             raise self.error
         return self.value
 
-    def configure(self, options):
-        if options.get("fail"):
+    def configure(self, settings):
+        if settings.fail:
             raise ZeroDivisionError("division by zero")
-        return options.get("returns", self)
+        return self if settings.returns is None else settings.returns
 
 
 def _odd_registry(reward: Reward):
@@ -209,6 +219,41 @@ def test_a_reward_configure_that_misbehaves_names_its_plugin(options, needle):
 
 
 # ---------------------------------------------------------------- perception providers
+class _OddProvider(PerceptionProvider):
+    name = "odd"
+
+    def configure(self, settings):
+        raise KeyError("cache")
+
+    def with_source(self, source):
+        return source
+
+    def objects(self, context, sample_token):
+        return []
+
+
+@pytest.mark.parametrize("source, needle", [
+    (None, r"configure\(\) raised KeyError: 'cache'"),
+    ("f.json", r"with_source\(\) returned 'f.json'; expected a PerceptionProvider"),
+])
+def test_a_provider_configure_or_with_source_that_misbehaves_names_its_plugin(source, needle):
+    def register_perception(register):
+        register(_OddProvider())
+
+    registry = _load(_module("odd_p", register_perception=register_perception), "odd_plugin")
+    with pytest.raises(PluginError) as err:
+        registry.perception("odd", source=source)
+    assert re.search(r"perception 'odd' \(plugin 'odd_plugin'\): " + needle, _one_line(err))
+
+
+def test_a_provider_without_a_source_or_options_refuses_them_in_one_line():
+    registry = load_registry()
+    with pytest.raises(UserError, match=r"^perception provider 'gt' takes no source \(got 'gt:f.json'\)$"):
+        registry.perception("gt", source="f.json")
+    with pytest.raises(UserError, match=r"^perception gt: takes no options, got radius$"):
+        registry.perception("gt", {"radius": 3})
+
+
 def _obj(**changes) -> ObjectState:
     fields = dict(track_id="t1", category="vehicle.car", cls="car", position_bev=np.array([1.0, 5.0]),
                   velocity_bev=np.zeros(2), yaw_bev=0.0, size_wlh=np.array([1.8, 4.5, 1.5]),

@@ -145,7 +145,7 @@ def _tiny_trainer(tmp_path, *, max_steps: int, save_steps: int = 1, items: int =
     from llavida_core.backbone import ModuleKeys
     from llavida_core.config import SFTConfig
     from llavida_core.training.loss import span_weights
-    from llavida_core.training.trl_seam import WeightedSFTTrainer, training_arguments
+    from llavida_core.training.trainers import WeightedSFTTrainer, training_arguments
 
     torch.manual_seed(0)
     model = Qwen2ForCausalLM(Qwen2Config(vocab_size=40, hidden_size=16, intermediate_size=32, num_hidden_layers=1,
@@ -170,7 +170,7 @@ def _tiny_trainer(tmp_path, *, max_steps: int, save_steps: int = 1, items: int =
 
 
 def test_a_divergence_on_the_last_step_stops_the_stage(tmp_path):
-    from llavida_core.training.trl_seam import train
+    from llavida_core.training.trainers import train
 
     trainer = _tiny_trainer(tmp_path, max_steps=2)
     weight = trainer.model.lm_head.weight
@@ -188,7 +188,7 @@ def test_a_divergence_on_the_last_step_stops_the_stage(tmp_path):
 def test_resume_after_a_kill_just_after_the_last_checkpoint_takes_no_phantom_step(tmp_path, lora):
     from training_fixtures import StopAfterSteps
 
-    from llavida_core.training.trl_seam import train
+    from llavida_core.training.trainers import train
 
     whole = _tiny_trainer(tmp_path / "whole", max_steps=4, save_steps=2, lora=lora)
     train(whole, tmp_path / "whole")

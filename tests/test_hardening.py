@@ -79,7 +79,7 @@ def test_a_non_finite_loss_stops_training_with_one_line(tmp_path):
     from llavida_core.backbone import ModuleKeys
     from llavida_core.config import SFTConfig
     from llavida_core.training.loss import span_weights
-    from llavida_core.training.trl_seam import WeightedSFTTrainer, training_arguments
+    from llavida_core.training.trainers import WeightedSFTTrainer, training_arguments
 
     model = Qwen2ForCausalLM(Qwen2Config(vocab_size=40, hidden_size=16, intermediate_size=32, num_hidden_layers=1,
                                          num_attention_heads=2, num_key_value_heads=1))

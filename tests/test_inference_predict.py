@@ -129,6 +129,21 @@ def test_bad_input_exits_2(ds, tmp_path, capsys, extra, needle):
     assert code == 2 and len(err) == 1 and needle in err[0]
 
 
+@pytest.mark.parametrize("backbone", ["qwen25vl", "llava_next"])
+def test_a_bad_backbone_option_is_the_same_line_in_predict_and_train(ds, tmp_path, capsys, backbone):
+    """predict parses its backbone options through the registry, as train parses ``backbone_options``."""
+    code = run_cli(["predict", "--backbone", backbone, "--preset", "test", "--dataset", str(ds),
+                    "--dtype", "int8", "--device", "cpu", "--output", str(tmp_path / "x.jsonl")])
+    predicted = capsys.readouterr().err
+    (tmp_path / "run.yaml").write_text("backbone_options:\n  dtype: int8\n")
+    trained = run_cli(["train", "--backbone", backbone, "--preset", "test", "--config", str(tmp_path / "run.yaml"),
+                       "--output", str(tmp_path / "run")])
+    assert code == trained == 2 and predicted == capsys.readouterr().err
+    assert predicted.count("\n") == 1 and f"backbone {backbone} option dtype" in predicted, predicted
+    assert "'int8' is not one of float32" in predicted
+    assert not (tmp_path / "x.jsonl").exists() and not (tmp_path / "run").exists()
+
+
 def test_missing_dataset_exits_2(tmp_path, capsys):
     code = run_cli(["predict", "--backbone", "qwen25vl", "--preset", "test", "--dataset", str(tmp_path / "none"),
                     "--output", str(tmp_path / "x.jsonl")])

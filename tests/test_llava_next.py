@@ -21,6 +21,7 @@ from llavida_core.answer import (
 )
 from llavida_core.backbones.encoding import check_prefix_stable, model_inputs
 from llavida_core.errors import UserError
+from llavida_core.tiler import IDENTITY_TILER
 from llavida_plugins.llava_next import LlavaNextBackbone
 from llavida_plugins.llava_next.template import Llama3Template
 
@@ -275,7 +276,7 @@ def test_load_missing_source_is_one_clear_error(backbone, source):
 
 def test_tiler_without_base_view_is_refused(backbone):
     with pytest.raises(UserError, match="base view"):
-        backbone.preset("test", options={"tiler": "identity"})
+        backbone.preset("test", options={"tiler": IDENTITY_TILER})
 
 
 def test_tiny_preset_size(backbone):

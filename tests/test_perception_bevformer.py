@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ import pytest
 from llavida_core import detections as D
 from llavida_core.errors import UserError
 from llavida_core.perception import select_key_objects
-from llavida_plugins.perception_bevformer import BEVFormerProvider
+from llavida_plugins.perception_bevformer import BEVFormerOptions, BEVFormerProvider
 from llavida_plugins.perception_bevformer.tracker import Frame, track_scene
 
 # The nuScenes LIDAR_TOP mounting: x right, y forward (a -90 deg yaw from the ego frame), plus a small offset.
@@ -77,7 +78,8 @@ def write_submission(path, results: dict) -> str:
 
 
 def provider_for(path, **options) -> BEVFormerProvider:
-    return BEVFormerProvider().configure(detections=path, **options)
+    provider = BEVFormerProvider()
+    return provider.configure(provider.parse_options({"detections": path, **options}))
 
 
 # ------------------------------------------------------------------ transforms
@@ -278,18 +280,26 @@ def test_selection_within_L_of_v_works_on_detected_objects(tmp_path):
 def test_provider_is_registered_and_configure_validates(tmp_path):
     from llavida_core.plugins import load_registry
 
-    provider = load_registry().perception("bevformer")
+    registry = load_registry()
+    provider = registry.perception("bevformer")
     assert isinstance(provider, BEVFormerProvider) and not provider.provides_future
-    with pytest.raises(UserError, match="score_threshold"):
-        provider.configure(score_threshold=2.0)
+    with pytest.raises(UserError, match=r"^perception bevformer: option score_threshold: "):
+        registry.perception("bevformer", {"score_threshold": 2.0})
     with pytest.raises(UserError, match="gates_m.*unknown class 'van'"):
-        provider.configure(gates_m={"van": 2.0})
-    with pytest.raises(UserError, match="no_such_option"):
-        provider.configure(no_such_option=1)
+        registry.perception("bevformer", {"gates_m": {"van": 2.0}})
+    with pytest.raises(UserError, match="bevformer.*no option 'no_such_option'"):
+        registry.perception("bevformer", {"no_such_option": 1})
     with pytest.raises(UserError, match="--detections"):
         provider.objects(FakeNuScenes(), "x")
     path = write_submission(tmp_path / "r.json", {})
-    assert provider.configure(detections=path).source == f"bevformer:{(tmp_path / 'r.json').resolve()}"
+    assert registry.perception("bevformer", {"detections": path}).source == \
+        f"bevformer:{(tmp_path / 'r.json').resolve()}"
+    # NAME:SOURCE gives the file; perception_options go on top of it (an explicit detections wins, as before)
+    sourced = registry.perception("bevformer", {"score_threshold": 0.4}, source=path)
+    assert (sourced.settings.detections, sourced.settings.score_threshold) == (Path(path), 0.4)
+    assert registry.perception("bevformer", {"detections": "o.json"}, source=path).settings.detections == \
+        Path("o.json")
+    assert registry.get("perception", "bevformer").settings == BEVFormerOptions()  # the registered one untouched
 
 
 # ------------------------------------------------------------------ the file format

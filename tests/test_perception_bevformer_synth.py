@@ -43,7 +43,8 @@ def _val_tokens(reader):
 def _provider(tmp_path, sub, **options):
     path = tmp_path / "results_nusc.json"
     write_json(path, sub)
-    return BEVFormerProvider().configure(detections=path, **options)
+    provider = BEVFormerProvider()
+    return provider.configure(provider.parse_options({"detections": path, **options}))
 
 
 def test_noisy_file_is_deterministic_and_leaves_samples_out(world, tmp_path):

@@ -48,7 +48,8 @@ def test_every_hook_registers_its_kind(kind, hook_name):
 
 def test_every_hookspec_has_a_kind_and_a_test():
     specs = {n for n, f in inspect.getmembers(hookspecs, inspect.isfunction) if n.startswith("register_")}
-    assert specs == set(hookspecs.KIND_HOOKS.values())
+    # register_commands is no kind: tests/test_plugin_commands.py covers it
+    assert specs == set(hookspecs.KIND_HOOKS.values()) | {"register_commands"}
 
 
 def test_duplicate_name_names_both_plugins():
@@ -130,7 +131,7 @@ def test_main_prints_user_error_as_one_line_and_exits_2(monkeypatch, capsys):
     def other():
         pass
 
-    monkeypatch.setattr(cli, "make_app", lambda: app)
+    monkeypatch.setattr(cli, "make_app", lambda **switches: app)  # main passes the switches it read from argv
     with pytest.raises(SystemExit) as exc:
         cli.main(["boom"])
     assert exc.value.code == 2

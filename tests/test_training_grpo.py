@@ -59,7 +59,7 @@ def test_collision_reward_on_a_hand_built_occupancy_map(protocol):
     plan = parse_answer(answer(GT))
     side = parse_answer(answer(GT + [5.0, 0.0]))
     gt_elsewhere = GT + [-5.0, 0.0]
-    reward = CollisionReward().configure({"protocol": protocol})
+    reward = CollisionReward().configure(CollisionReward().parse_options({"protocol": protocol}))
     assert reward.score(plan, Target(gt_elsewhere, MASK, occupancy={protocol: maps})) == pytest.approx(-1 / 6)
     assert reward.score(side, Target(gt_elsewhere, MASK, occupancy={protocol: maps})) == 0.0
     assert reward.score(plan, Target(GT, MASK, occupancy={protocol: maps})) == 0.0  # the GT collides too
@@ -86,10 +86,12 @@ def test_rewards_config_composes_registered_plugins_and_refuses_bad_terms():
     assert compose(registry, []).names == ["l2"]  # [] = tpo.reward alone
     with pytest.raises(UserError, match="reward"):
         compose(registry, resolve(overrides={"rewards": [{"name": "nope"}]}).rewards)
-    with pytest.raises(UserError, match="protocol"):
+    with pytest.raises(UserError, match=r"^rewards: collision option protocol: must be one of stp3, uniad, not 'x'$"):
         compose(registry, resolve(overrides={"rewards": [{"name": "collision", "options": {"protocol": "x"}}]}).rewards)
-    with pytest.raises(UserError, match="no option"):
+    with pytest.raises(UserError, match=r"^rewards: collision has no option 'radius' \(known: protocol\)$"):
         compose(registry, resolve(overrides={"rewards": [{"name": "collision", "options": {"radius": 1}}]}).rewards)
+    with pytest.raises(UserError, match=r"^rewards: l2 takes no options, got a, b$"):
+        compose(registry, resolve(overrides={"rewards": [{"name": "l2", "options": {"b": 1, "a": 2}}]}).rewards)
     with pytest.raises(UserError, match="rewards or tpo.reward"):
         resolve(overrides={"rewards": [{"name": "l2"}], "tpo": {"reward": "format"}})
     with pytest.raises(UserError, match="weight"):
@@ -179,7 +181,7 @@ def test_one_grpo_step_raises_the_probability_of_the_higher_reward_answer(tmp_pa
     """A toy group of two answers, rewards 1 and 0: after one trainer step the better one is more likely and
     the worse one less (the real trainer, loss and optimizer; the rollout is fixed)."""
     from llavida_core.config import GRPOConfig
-    from llavida_core.training import trl_seam
+    from llavida_core.training import trainers
 
     registry = load_registry()
     backbone, loaded = _tiny(registry)
@@ -197,8 +199,8 @@ def test_one_grpo_step_raises_the_probability_of_the_higher_reward_answer(tmp_pa
 
     cfg = GRPOConfig(lr_llm=1e-3, lr_projector=1e-3, max_steps=1, per_device_batch=1, global_batch=1,
                      warmup_ratio=0.0, lr_scheduler="constant", save_steps=10)
-    trainer = trl_seam.OnlineGRPOTrainer(
-        model=loaded.model, args=trl_seam.training_arguments(cfg, tmp_path, seed=0, disable_tqdm=True),
+    trainer = trainers.OnlineGRPOTrainer(
+        model=loaded.model, args=trainers.training_arguments(cfg, tmp_path, seed=0, disable_tqdm=True),
         train_dataset=[0], data_collator=lambda items: {"index": torch.tensor(items)},
         module_keys=backbone.module_keys, rollout=rollout, reference=reference.model.eval())
     trainer.train()

@@ -1,4 +1,5 @@
-"""The Trainer subclasses of the seam module, on a tiny text-only causal LM (no backbone needed)."""
+"""The Trainer subclasses and arguments of training/trainers.py, on a tiny text-only causal LM (no backbone
+needed)."""
 
 import copy
 
@@ -8,7 +9,7 @@ import torch
 from llavida_core.backbone import ModuleKeys
 from llavida_core.config import SFTConfig, TPOConfig
 from llavida_core.training.loss import dpo_loss, sequence_logps, span_weights, weighted_loss
-from llavida_core.training.trl_seam import (
+from llavida_core.training.trainers import (
     PairwiseDPOTrainer,
     WeightedSFTTrainer,
     grad_accum_steps,
@@ -92,6 +93,69 @@ def test_the_arguments_carry_each_stages_settings(tmp_path):
     assert lrs == {"vision": 1e-5, "projector": 2e-4, "language": 1e-3}
 
 
+# What each stage's arguments take from its config (the demo profile's values, as the arguments had them before
+# the one schema: beta / rpo_alpha / clip_eps / iterations were passed by name, λ went to the collator).
+DEMO_STAGE_VALUES = {
+    "sft": ("SFTArguments", {"lr_vision": 2e-3, "lr_projector": 2e-3, "lambda_weight": 1.2}),
+    "tpo": ("TPOArguments", {"lr_vision": 0.0, "lr_projector": 3e-5, "beta": 0.1, "rpo_alpha": 1.0}),
+    "grpo": ("GRPOArguments", {"lr_vision": 0.0, "lr_projector": 3e-5, "beta": 0.04, "clip_eps": 0.2,
+                               "iterations": 1}),
+}
+# A changed value per stage field (valid for the demo config: grpo.save_steps 12 is a multiple of 3).
+CHANGED = {"lr_vision": 1e-6, "lr_projector": 1e-6, "lambda_weight": 2.5, "beta": 0.5, "rpo_alpha": 0.25,
+           "clip_eps": 0.1, "iterations": 3}
+
+
+def _demo():
+    from llavida_core.config import resolve
+
+    return resolve(profile="demo")
+
+
+@pytest.mark.parametrize("stage", sorted(DEMO_STAGE_VALUES))
+def test_each_stage_arguments_take_the_configs_values(tmp_path, stage):
+    from dataclasses import fields
+
+    from llavida_core.training.trainers import stage_fields
+
+    cfg = getattr(_demo(), stage)
+    args = training_arguments(cfg, tmp_path, seed=0)
+    name, expected = DEMO_STAGE_VALUES[stage]
+    assert type(args).__name__ == name and stage_fields(type(args)) == list(expected)
+    assert {f: getattr(args, f) for f in expected} == expected == {f: getattr(cfg, f) for f in expected}
+    # no competing default: the dataclass leaves every stage field to the config
+    assert all(f.default is None for f in fields(type(args)) if f.name in expected)
+
+
+@pytest.mark.parametrize("stage,field", [(s, f) for s in sorted(DEMO_STAGE_VALUES) for f in DEMO_STAGE_VALUES[s][1]])
+def test_a_changed_config_value_changes_the_argument(tmp_path, stage, field):
+    cfg = getattr(_demo(), stage)
+    assert getattr(cfg, field) != CHANGED[field]
+    changed = type(cfg).model_validate({**cfg.model_dump(), field: CHANGED[field]})
+    assert getattr(training_arguments(changed, tmp_path, seed=0), field) == CHANGED[field]
+
+
+def test_the_sft_collator_weights_by_the_arguments_lambda(tmp_path):
+    from llavida_core.training.data import SFTCollator
+
+    class Loaded:
+        def collate(self, items, padding_side):
+            return {k: torch.cat([it[k] for it in items]) for k in ("input_ids", "labels", "span_ids")}
+
+    item = batch(3)
+    args = training_arguments(SFTConfig(lambda_weight=2.5), tmp_path, seed=0)
+    out = SFTCollator(Loaded(), args)([item])
+    assert torch.equal(out["loss_weights"], span_weights(item["span_ids"], item["labels"], 2.5))
+    assert float(out["loss_weights"].max()) == 2.5
+
+
+def test_a_config_that_is_no_stage_has_no_arguments(tmp_path):
+    from llavida_core.config import TrainCommon
+
+    with pytest.raises(TypeError, match="TrainCommon is not a stage config"):
+        training_arguments(TrainCommon(), tmp_path, seed=0)
+
+
 def test_parameter_groups_use_per_part_learning_rates():
     model = tiny_lm()
     model.model.embed_tokens.weight.requires_grad_(False)
@@ -141,7 +205,7 @@ def test_the_trainer_trains_and_saves_checkpoints(tmp_path):
 
 
 def test_module_part_prefers_the_longest_prefix():
-    from llavida_core.training.trl_seam import module_part
+    from llavida_core.training.trainers import module_part
 
     keys = ModuleKeys(vision=("model.visual.",), projector=("model.visual.merger.",),
                       language=("model.language_model.", "lm_head."))
@@ -222,7 +286,7 @@ def test_gradient_checkpointing_gives_the_same_gradients(tmp_path, finetune):
 
 
 def test_gradient_checkpointing_auto_is_off_on_cpu_and_for_lora():
-    from llavida_core.training.trl_seam import gradient_checkpointing
+    from llavida_core.training.trainers import gradient_checkpointing
 
     assert gradient_checkpointing(SFTConfig(), cuda=True) is True
     assert gradient_checkpointing(SFTConfig(), cuda=False) is False

@@ -16,20 +16,30 @@ from __future__ import annotations
 
 import math
 
-from llavida_core.errors import UserError, unknown_name
-from llavida_core.tiler import IDENTITY_TILER, PAPER_TILER, Tiler
+from llavida_core.errors import UserError
+from llavida_core.tiler import PAPER_TILER, Tiler
 
-BUILTIN_TILERS = {t.name: t for t in (PAPER_TILER, IDENTITY_TILER)}
+
+def known_tiler(tiler: str | Tiler) -> Tiler | None:
+    """The options' tiler as the object, or None for a name only the plugin registry knows. Tilers are looked up
+    by name in the registry alone: ``Registry.backbone_options`` (the recipe, ``llavida predict``) puts the
+    registered object into the options. The one name known here is the options' default, the paper's tiler,
+    which options made in direct Python use (``backbone.preset("test")``) hold as a name, as a backbone knows
+    its own chat template."""
+    if isinstance(tiler, Tiler):
+        return tiler
+    return PAPER_TILER if tiler == PAPER_TILER.name else None
 
 
 def resolve_tiler(tiler: str | Tiler) -> Tiler:
-    """The tiler itself, or a built-in one by name. Options parsed through ``Registry.backbone_options`` (what
-    the recipe does) already hold the object, looked up among every plugin's registered tilers."""
-    if isinstance(tiler, Tiler):
-        return tiler
-    if tiler not in BUILTIN_TILERS:
-        raise unknown_name("tiler", tiler, BUILTIN_TILERS)
-    return BUILTIN_TILERS[tiler]
+    """The options' tiler as the object (see :func:`known_tiler`); another name is a UserError that says where
+    tilers are looked up."""
+    found = known_tiler(tiler)
+    if found is None:
+        raise UserError(f"backbone option tiler: {tiler!r} is a name; tilers other than the default "
+                        f"{PAPER_TILER.name!r} are looked up through the plugin registry "
+                        f"(Registry.backbone_options)")
+    return found
 
 
 def tiler_token_budget(tiler: Tiler, view_tokens: int) -> int:

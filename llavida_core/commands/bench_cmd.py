@@ -1,7 +1,8 @@
 """`llavida bench ...`: the shared Typer sub-app that benchmark commands join.
 
-Another command module adds a benchmark with ``add_bench_command("latency", fn)`` from its ``register(app)``;
-the sub-app is built once per process (:func:`bench_app`) and joined to the CLI here.
+``register(app)`` adds the built-in benchmarks (their functions live beside the commands they time) and joins
+the sub-app to the CLI; a plugin's ``register_commands`` may add one with ``add_bench_command("name", fn)``.
+The sub-app is built once per process (:func:`bench_app`).
 """
 
 from __future__ import annotations
@@ -27,4 +28,10 @@ def add_bench_command(name: str, fn: Callable, **kwargs) -> None:
 
 
 def register(app: typer.Typer) -> None:
+    from llavida_core.commands import bench_inference_cmd, evaluate_cmd
+
+    add_bench_command("evaluator", evaluate_cmd.bench_evaluator_command)
+    add_bench_command("latency", bench_inference_cmd.latency_command)
+    add_bench_command("sampling", bench_inference_cmd.sampling_command)
+    add_bench_command("answer-tokens", bench_inference_cmd.answer_tokens_command)
     app.add_typer(bench_app(), name="bench")

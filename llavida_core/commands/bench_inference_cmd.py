@@ -9,7 +9,6 @@ from typing import Annotated
 import typer
 
 from llavida_core.bounds import MAX_GROUP, MAX_NEW_TOKENS, MAX_REPEATS, MAX_SAMPLES, MAX_SCENES, check_range
-from llavida_core.commands.bench_cmd import add_bench_command
 from llavida_core.errors import UserError
 
 
@@ -147,9 +146,3 @@ def answer_tokens_command(
             result = answer_tokens(dataset_records(ds))
     result["dataset"] = str(dataset) if dataset else f"synthetic ({scenes} scenes, seed {seed})"
     _emit(result, as_json, output)
-
-
-def register(app: typer.Typer) -> None:
-    add_bench_command("latency", latency_command)
-    add_bench_command("sampling", sampling_command)
-    add_bench_command("answer-tokens", answer_tokens_command)

@@ -9,7 +9,6 @@ from typing import Annotated
 
 import typer
 
-from llavida_core.commands.bench_cmd import add_bench_command
 from llavida_core.errors import UserError
 
 
@@ -210,4 +209,3 @@ def bench_evaluator_command(
 def register(app: typer.Typer) -> None:
     app.command("evaluate")(evaluate_command)
     app.command("baseline")(baseline_command)
-    add_bench_command("evaluator", bench_evaluator_command)

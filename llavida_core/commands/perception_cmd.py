@@ -45,34 +45,35 @@ def format_report(rep: dict) -> str:
     return "\n".join(lines)
 
 
+def check_command(
+    detections: Annotated[Path, typer.Option("--detections", help="nuScenes detection-submission JSON.")],
+    dataroot: Annotated[Path, typer.Option("--dataroot", help="nuScenes dataroot.")],
+    version: Annotated[str, typer.Option("--version", help="nuScenes version.")] = "v1.0-mini",
+    split: Annotated[str, typer.Option("--split", help="train | val | all: the samples the file must "
+                                                        "cover.")] = "val",
+    min_score: Annotated[float, typer.Option(
+        "--min-score", help="Detections below this score are left out of precision/recall (the "
+                            "bevformer provider's default threshold).")] = DEFAULT_SCORE_THRESHOLD,
+    allow_missing: Annotated[bool, typer.Option(
+        "--allow-missing", help="Count samples missing from the file instead of failing.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
+):
+    """Coverage, score histogram and precision/recall against GT at 2 m of a detection file."""
+    from llavida_core.detections import load_submission
+    from llavida_core.io import dumps
+    from llavida_core.perception_check import check_report
+
+    if split not in SPLITS:
+        raise UserError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
+    if not math.isfinite(min_score):  # click reads "nan" as a float; the JSON report would hold NaN
+        raise UserError(f"--min-score must be a finite number, got {min_score}")
+    submission = load_submission(detections)
+    rep = check_report(load_reader(dataroot, version), submission, split, allow_missing=allow_missing,
+                       min_score=min_score)
+    typer.echo(dumps(rep, indent=2) if as_json else format_report(rep))
+
+
 def register(app: typer.Typer) -> None:
     perception = typer.Typer(help="Perception providers and detection files.", no_args_is_help=True)
     app.add_typer(perception, name="perception")
-
-    @perception.command("check")
-    def check(
-        detections: Annotated[Path, typer.Option("--detections", help="nuScenes detection-submission JSON.")],
-        dataroot: Annotated[Path, typer.Option("--dataroot", help="nuScenes dataroot.")],
-        version: Annotated[str, typer.Option("--version", help="nuScenes version.")] = "v1.0-mini",
-        split: Annotated[str, typer.Option("--split", help="train | val | all: the samples the file must "
-                                                            "cover.")] = "val",
-        min_score: Annotated[float, typer.Option(
-            "--min-score", help="Detections below this score are left out of precision/recall (the "
-                                "bevformer provider's default threshold).")] = DEFAULT_SCORE_THRESHOLD,
-        allow_missing: Annotated[bool, typer.Option(
-            "--allow-missing", help="Count samples missing from the file instead of failing.")] = False,
-        as_json: Annotated[bool, typer.Option("--json", help="Machine-readable output.")] = False,
-    ):
-        """Coverage, score histogram and precision/recall against GT at 2 m of a detection file."""
-        from llavida_core.detections import load_submission
-        from llavida_core.io import dumps
-        from llavida_core.perception_check import check_report
-
-        if split not in SPLITS:
-            raise UserError(f"--split must be one of {', '.join(SPLITS)}, got {split!r}")
-        if not math.isfinite(min_score):  # click reads "nan" as a float; the JSON report would hold NaN
-            raise UserError(f"--min-score must be a finite number, got {min_score}")
-        submission = load_submission(detections)
-        rep = check_report(load_reader(dataroot, version), submission, split, allow_missing=allow_missing,
-                           min_score=min_score)
-        typer.echo(dumps(rep, indent=2) if as_json else format_report(rep))
+    perception.command("check")(check_command)

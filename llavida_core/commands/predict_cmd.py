@@ -12,7 +12,6 @@ import typer
 from llavida_core.bounds import MAX_SAMPLES, MAX_SEED, check_range
 from llavida_core.errors import UserError
 
-DTYPES = ("float32", "float64", "bfloat16", "float16")
 SUBSETS = ("first", "spread")  # --subset, as the config's eval.subset
 
 
@@ -30,7 +29,9 @@ def resolve_device(device: str):
 
 def load_backbone(registry, backbone: str | None, preset: str | None, model: str | None, *, seed: int = 0,
                   dtype: str = "float32", device: str = "auto"):
-    """``(loaded, model_dir or None)`` from ``--preset`` (built in code) or ``--model`` (a directory or hub id)."""
+    """``(loaded, model_dir or None)`` from ``--preset`` (built in code) or ``--model`` (a directory or hub id);
+    ``--dtype`` is the backbone option ``dtype``, parsed through the registry as ``llavida train`` parses
+    ``backbone_options`` (the same bad option, the same line)."""
     import torch
 
     from llavida_core.console import quiet_libraries
@@ -42,17 +43,16 @@ def load_backbone(registry, backbone: str | None, preset: str | None, model: str
     if not backbone:
         why = "with --preset" if preset is not None else "(the model has no llavida_training.json naming it)"
         raise UserError(f"--backbone is required {why}; see `llavida plugins list`")
-    if dtype not in DTYPES:
-        raise UserError(f"--dtype must be one of {', '.join(DTYPES)}, not {dtype!r}")
     check_range(seed, "--seed", 0, MAX_SEED)
     spec = registry.backbone(backbone)
+    options = registry.backbone_options(spec, {"dtype": dtype})
     dev = resolve_device(device)
     with quiet_libraries():  # no "Loading weights" bar
         if preset is not None:
-            loaded, model_dir = spec.preset(preset, seed=seed), None
+            loaded, model_dir = spec.preset(preset, seed=seed, options=options), None
         else:
-            loaded, model_dir = spec.load(model, {"dtype": dtype}), (Path(model) if Path(model).is_dir() else None)
-    loaded.model.to(device=dev, dtype=getattr(torch, dtype))
+            loaded, model_dir = spec.load(model, options), (Path(model) if Path(model).is_dir() else None)
+    loaded.model.to(device=dev, dtype=getattr(torch, options.dtype))
     loaded.model.eval()
     return loaded, model_dir
 

@@ -105,19 +105,9 @@ def _make_annotator(options: BuildOptions, output: Path) -> Annotator:
 
 
 def _perception(options: BuildOptions, registry):
+    """The configured provider of ``perception`` (``NAME`` or ``NAME:SOURCE``) and ``perception_options``."""
     name, _, arg = options.perception.partition(":")
-    provider = registry.perception(name)
-    if arg:
-        configure = getattr(provider, "with_source", None)
-        if configure is None:
-            raise UserError(f"perception provider {name!r} takes no source (got {options.perception!r})")
-        provider = configure(arg)
-    if options.perception_options:
-        configure = getattr(provider, "configure", None)
-        if configure is None:
-            raise UserError(f"perception provider {name!r} takes no options (got {options.perception_options})")
-        provider = configure(**options.perception_options)
-    return provider
+    return registry.perception(name, options.perception_options, source=arg or None)
 
 
 def _source_digest(options: BuildOptions) -> str | None:
@@ -244,7 +234,7 @@ def _extract_records(sd: SceneData, reader: NuScenesReader, options: BuildOption
         stats.state_from_poses += source == "poses"
         per, cum, m_mask = labels[i]
         objs = check_objects(provider.objects(ctx, kf.token),
-                             f"perception {getattr(provider, 'name', type(provider).__name__)!r}: sample {kf.token}")
+                             f"perception {provider.name!r}: sample {kf.token}")
         key = select_key_objects(objs, speed, l0=options.l0, kappa=options.kappa, max_objects=options.max_objects)
         if options.check_images:
             for ch in CAMERAS:
@@ -570,8 +560,7 @@ def _metadata(reader, version: str, options: BuildOptions, provider, annotator, 
         "schema_version": SCHEMA_VERSION, "dataroot": str(reader.dataroot), "version": version,
         "splits": {sp: split_stats[sp].records for sp in selected},
         "options": options.model_dump(mode="json"),
-        "perception": {"source": getattr(provider, "source", None) or options.perception,
-                       "details": provider.describe() if hasattr(provider, "describe") else None},
+        "perception": {"source": provider.source or options.perception, "details": provider.describe()},
         "annotator": {**annotator.describe(),
                       "splits": {sp: {"annotated": annot_stats[sp].annotated, "accepted": annot_stats[sp].accepted,
                                       "rejected": annot_stats[sp].rejected,

@@ -25,49 +25,52 @@ SPLITS = ("train", "val")
 
 
 class SplitGT:
-    """``DS/gt/<split>.npz``: arrays loaded on first access; ``occ_*`` unpacked to bool (N, 6, 200, 200)."""
+    """``DS/gt/<split>.npz`` under the names of the data API, read (and checked) by the one reader of that file,
+    the evaluator's ``load_gt_npz`` beside its writer; ``occ_*`` unpacked to bool (N, 6, 200, 200) on first
+    access."""
 
     def __init__(self, path: Path) -> None:
-        if not path.is_file():
-            raise UserError(f"GT file not found: {path}")
+        from llavida_core.evaluation.groundtruth import load_gt_npz  # inside: evaluation/ imports data/
+
         self.path = path
-        self._npz = np.load(path, allow_pickle=False)
+        self.ground_truth = load_gt_npz(path)
 
     def __len__(self) -> int:
         return len(self.tokens)
 
-    def _get(self, name: str) -> np.ndarray:
-        if name not in self._npz.files:
+    def _actions(self, name: str) -> np.ndarray:
+        value = getattr(self.ground_truth, name)
+        if value is None:
             raise UserError(f"{self.path}: missing array {name}")
-        return self._npz[name]
+        return value
 
-    @cached_property
+    @property
     def tokens(self) -> list[str]:
-        return [str(t) for t in self._get("tokens")]
+        return self.ground_truth.tokens
 
-    @cached_property
+    @property
     def traj(self) -> np.ndarray:
-        return self._get("traj")
+        return self.ground_truth.traj
 
-    @cached_property
+    @property
     def traj_mask(self) -> np.ndarray:
-        return self._get("traj_mask")
+        return self.ground_truth.traj_mask
 
-    @cached_property
+    @property
     def meta_actions(self) -> np.ndarray:
-        return self._get("meta_actions")
+        return self._actions("meta_actions")
 
-    @cached_property
+    @property
     def meta_actions_cumulative(self) -> np.ndarray:
-        return self._get("meta_actions_cumulative")
+        return self._actions("meta_actions_cumulative")
 
-    @cached_property
+    @property
     def occ_uniad_packed(self) -> np.ndarray:
-        return self._get("occ_uniad")
+        return self.ground_truth.occ["uniad"]
 
-    @cached_property
+    @property
     def occ_stp3_packed(self) -> np.ndarray:
-        return self._get("occ_stp3")
+        return self.ground_truth.occ["stp3"]
 
     @cached_property
     def occ_uniad(self) -> np.ndarray:
@@ -118,13 +121,10 @@ class Dataset:
         if split not in self.splits:
             raise UserError(f"{self.root}: no split {split!r} (has: {', '.join(self.splits) or 'none'})")
 
-    def record_files(self, split: str) -> list[Path]:
-        self._check_split(split)
-        return sorted((self.root / "records" / split).glob("*.jsonl"))
-
     def records(self, split: str) -> list[dict]:
         """A split's records, scenes in file-name order ([] for a split the build found no keyframes in)."""
-        return [r for f in self.record_files(split) for r in read_jsonl(f, "record file")]
+        self._check_split(split)
+        return read_records(self.root, split) if self.has_split(split) else []
 
     def image_path(self, record: dict, view: str) -> Path:
         """The image's path under the dataroot; a record (of a tampered dataset) naming a path outside it is
@@ -143,6 +143,19 @@ class Dataset:
         if split not in self._gt:
             self._gt[split] = SplitGT(self.root / "gt" / f"{split}.npz")
         return self._gt[split]
+
+
+def read_records(root, split: str) -> list[dict]:
+    """``root/records/<split>/*.jsonl`` in file-name order, one record per keyframe: the one reader of record
+    files, for ``Dataset.records`` and for what reads a dataset folder without its metadata (the baselines,
+    the report's front views, the data digest, the labeler experiments)."""
+    folder = Path(root) / "records" / split
+    if not folder.is_dir():
+        raise UserError(f"no records for split {split!r}: {folder} is not a directory")
+    files = sorted(folder.glob("*.jsonl"))
+    if not files:
+        raise UserError(f"{folder}: no .jsonl record files")
+    return [r for path in files for r in read_jsonl(path, "record file")]
 
 
 def upgrade_v1(meta: dict) -> dict:

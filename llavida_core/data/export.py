@@ -17,13 +17,10 @@ def export_gt(dataset_dir, output_dir, *, split: str = "val", fmt: str = "agentd
     (1, 6, 200, 200)), through the evaluator's own writer so the two never disagree."""
     if fmt not in GT_EXPORT_FORMATS:
         raise UserError(f"unknown GT export format {fmt!r}; known: {', '.join(GT_EXPORT_FORMATS)}")
-    from llavida_core.evaluation.groundtruth import AGENTDRIVER_FILES, export_agentdriver, load_gt_npz
+    from llavida_core.evaluation.groundtruth import AGENTDRIVER_FILES, export_agentdriver
 
     check_output_dir(output_dir, inputs=dataset_inputs(dataset_dir), files=AGENTDRIVER_FILES.values())
-    ds = load_dataset(dataset_dir)
-    ds._check_split(split)
-    gt = load_gt_npz(ds.root / "gt" / f"{split}.npz")
-    return export_agentdriver(gt, output_dir)
+    return export_agentdriver(load_dataset(dataset_dir).gt(split).ground_truth, output_dir)
 
 
 def llava_item(record: dict, image_path) -> dict:

@@ -19,11 +19,12 @@ from llavida_core.data.ego import CanPoses, PoseTrack
 from llavida_core.errors import UserError
 from llavida_core.geometry import Rigid, lidar2global, yaw_from_quat
 from llavida_core.guard import MAX_COORD_M, MAX_SPEED_MPS, check_numbers, check_text, is_inside, is_int
+from llavida_core.prompts import CAMERA_ORDER
 
 TABLES = ("category", "attribute", "visibility", "instance", "sensor", "calibrated_sensor", "ego_pose", "log",
           "scene", "sample", "sample_data", "sample_annotation", "map")
 # The paper's camera order: rear, rear-left, rear-right, front, front-left, front-right.
-CAMERAS = ("CAM_BACK", "CAM_BACK_LEFT", "CAM_BACK_RIGHT", "CAM_FRONT", "CAM_FRONT_LEFT", "CAM_FRONT_RIGHT")
+CAMERAS = CAMERA_ORDER  # the six nuScenes cameras, in the one order prompts and records use
 SPLIT_LISTS = {"v1.0-mini": {"train": "mini_train", "val": "mini_val"},
                "v1.0-trainval": {"train": "train", "val": "val"}}
 MAX_VELOCITY_DT_S = 1.5  # the devkit's box_velocity limit (doubled for centred differences)

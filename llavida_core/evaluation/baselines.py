@@ -7,36 +7,22 @@
 - ``ego-mlp``: a small numpy MLP on [speed, acceleration, yaw rate, history (4 x 2) and its mask,
   mission-goal one-hot], trained on the train split in seconds, deterministic for a seed.
 
-All read ``DS/records/<split>/*.jsonl`` and return ``{token: [[x, y]] * 6}``.
+All read ``DS/records/<split>/*.jsonl`` (``data/dataset.py`` ``read_records``) and return
+``{token: [[x, y]] * 6}``.
 """
 
 from __future__ import annotations
 
 from itertools import pairwise
-from pathlib import Path
 
 import numpy as np
 
+from llavida_core.data.dataset import read_records
 from llavida_core.errors import UserError
-from llavida_core.io import read_jsonl
 
 KINDS = ("constant-velocity", "constant-velocity-yaw", "ego-mlp")
 STEP_S = 0.5
 _TIMES = STEP_S * np.arange(1, 7)
-
-
-def read_records(dataset, split: str) -> list[dict]:
-    """Records of a split in file-name order (one JSON object per keyframe)."""
-    folder = Path(dataset) / "records" / split
-    if not folder.is_dir():
-        raise UserError(f"no records for split {split!r}: {folder} is not a directory")
-    files = sorted(folder.glob("*.jsonl"))
-    if not files:
-        raise UserError(f"{folder}: no .jsonl record files")
-    rows = []
-    for path in files:
-        rows.extend(read_jsonl(path, "record file"))
-    return rows
 
 
 def _field(record: dict, *keys: str):

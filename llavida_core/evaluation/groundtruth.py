@@ -87,6 +87,7 @@ def _npz_maps(data, key: str, n: int, path: Path) -> np.ndarray:
 
 
 def load_gt_npz(path, protocols=PROTOCOLS) -> GroundTruth:
+    """Read and check ``DS/gt/<split>.npz``: the one reader of that file (``Dataset.gt`` reads through it)."""
     path = Path(path)
     if not path.is_file():
         raise UserError(f"GT file not found: {path}")

@@ -256,7 +256,7 @@ def project_bev_to_image(points_bev, camera: dict, lidar: dict | None = None) ->
 
 
 def _dataset_records(dataset: Path, split: str, tokens: set[str]) -> dict[str, dict]:
-    from llavida_core.evaluation.baselines import read_records
+    from llavida_core.data.dataset import read_records
 
     return {r.get("sample_token"): r for r in read_records(dataset, split) if r.get("sample_token") in tokens}
 

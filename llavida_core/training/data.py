@@ -45,16 +45,18 @@ class TokenCounter:
 
 
 class SFTCollator:
-    """Right-padded batch + per-token ``loss_weights`` from the span ids (λ on meta-action/trajectory)."""
+    """Right-padded batch + per-token ``loss_weights`` from the span ids, λ on meta-action/trajectory read from
+    ``args.lambda_weight`` (the stage's :class:`~llavida_core.training.trainers.SFTArguments`, as the trainers
+    read theirs)."""
 
-    def __init__(self, loaded, lam: float, counter: TokenCounter | None = None):
-        self.loaded, self.lam, self.counter = loaded, lam, counter
+    def __init__(self, loaded, args, counter: TokenCounter | None = None):
+        self.loaded, self.args, self.counter = loaded, args, counter
 
     def __call__(self, items: list) -> dict:
         from llavida_core.training.loss import span_weights
 
         batch = self.loaded.collate(items, padding_side="right")
-        batch["loss_weights"] = span_weights(batch["span_ids"], batch["labels"], self.lam)
+        batch["loss_weights"] = span_weights(batch["span_ids"], batch["labels"], self.args.lambda_weight)
         if self.counter is not None:
             self.counter.add(batch)
         return batch

@@ -41,7 +41,7 @@ def group_rewards(scores: list[float | None], penalty: float) -> list[float]:
 
 
 class Rollout:
-    """``rollout(indices, step)`` of :class:`~llavida_core.training.trl_seam.OnlineGRPOTrainer`: sample,
+    """``rollout(indices, step)`` of :class:`~llavida_core.training.trainers.OnlineGRPOTrainer`: sample,
     score, encode."""
 
     def __init__(self, policy, prompts, encoded, targets, reward, cfg, seed: int, counter: TokenCounter):
@@ -87,7 +87,7 @@ class _IndexCollator:
 
 def run_grpo(ctx) -> None:
     from llavida_core.modelio.samples import encode_prompts
-    from llavida_core.training import trl_seam
+    from llavida_core.training import trainers
     from llavida_core.training.pipeline import world
     from llavida_core.training.sft import prepare_model
     from llavida_core.training.tpo import pick_prompts
@@ -111,8 +111,8 @@ def run_grpo(ctx) -> None:
     counter = TokenCounter()
     rollout = Rollout(policy, prompts, encoded, rt.targets("train", prompts, reward), reward, g, cfg.seed, counter)
     trainer_dir = work / "trainer"
-    args = trl_seam.training_arguments(g, trainer_dir, seed=cfg.seed)
-    trainer = trl_seam.OnlineGRPOTrainer(
+    args = trainers.training_arguments(g, trainer_dir, seed=cfg.seed)
+    trainer = trainers.OnlineGRPOTrainer(
         model=policy.model, args=args, train_dataset=list(range(len(prompts))), data_collator=_IndexCollator(),
         processing_class=policy.processor, callbacks=rt.callbacks("grpo"), module_keys=rt.backbone.module_keys,
         rollout=rollout, reference=reference)

@@ -23,7 +23,7 @@ STANDSTILL = np.zeros((6, 2))
 
 def freeze_parts(model, module_keys, parts) -> int:
     """Set ``requires_grad=False`` on the named parts; returns how many parameters were frozen."""
-    from llavida_core.training.trl_seam import module_part
+    from llavida_core.training.trainers import module_part
 
     n = 0
     for name, p in model.named_parameters():
@@ -116,7 +116,7 @@ def select_checkpoint(ctx, backbone, cands: list[Path], *, val_samples, lora: bo
 
 
 def run_sft(ctx) -> None:
-    from llavida_core.training import trl_seam
+    from llavida_core.training import trainers
     from llavida_core.training.pipeline import is_main, world
 
     cfg = ctx.config
@@ -133,13 +133,12 @@ def run_sft(ctx) -> None:
     counter = TokenCounter()
     data = EncodedDataset(train, lambda s: encode_sample(loaded, s), cache=len(train) <= 20000)
     trainer_dir = work / "trainer"
-    args = trl_seam.training_arguments(cfg.sft, trainer_dir, seed=cfg.seed)
-    trainer = trl_seam.WeightedSFTTrainer(
-        model=loaded.model, args=args, train_dataset=data, data_collator=SFTCollator(loaded, cfg.sft.lambda_weight,
-                                                                                    counter),
+    args = trainers.training_arguments(cfg.sft, trainer_dir, seed=cfg.seed)
+    trainer = trainers.WeightedSFTTrainer(
+        model=loaded.model, args=args, train_dataset=data, data_collator=SFTCollator(loaded, args, counter),
         processing_class=loaded.processor, callbacks=rt.callbacks("sft"), module_keys=backbone.module_keys)
     t0 = time.perf_counter()
-    result, resume = trl_seam.train(trainer, trainer_dir)
+    result, resume = trainers.train(trainer, trainer_dir)
     seconds = time.perf_counter() - t0
     if not is_main():
         return

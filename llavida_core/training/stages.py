@@ -169,10 +169,10 @@ class Runtime:
         import time
 
         from llavida_core.modelio import saved
-        from llavida_core.training import trl_seam
+        from llavida_core.training import trainers
 
         t0 = time.perf_counter()
-        result, resume = trl_seam.train(trainer, trainer_dir)
+        result, resume = trainers.train(trainer, trainer_dir)
         seconds = time.perf_counter() - t0
         if not is_main():
             return None

@@ -132,7 +132,7 @@ def encode_pair(loaded, row: dict, max_answer_words: int | None) -> dict:
 
 
 def run_tpo(ctx) -> None:
-    from llavida_core.training import trl_seam
+    from llavida_core.training import trainers
     from llavida_core.training.pipeline import is_main, world
     from llavida_core.training.sft import prepare_model
 
@@ -158,8 +158,8 @@ def run_tpo(ctx) -> None:
     del reference
     counter = TokenCounter()
     trainer_dir = work / "trainer"
-    args = trl_seam.training_arguments(cfg.tpo, trainer_dir, seed=cfg.seed)
-    trainer = trl_seam.PairwiseDPOTrainer(
+    args = trainers.training_arguments(cfg.tpo, trainer_dir, seed=cfg.seed)
+    trainer = trainers.PairwiseDPOTrainer(
         model=policy.model, args=args, train_dataset=EncodedDataset(items, lambda x: x, cache=False),
         data_collator=PairCollator(policy, counter), processing_class=policy.processor,
         callbacks=rt.callbacks("tpo"), module_keys=rt.backbone.module_keys)

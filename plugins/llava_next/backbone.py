@@ -20,7 +20,7 @@ from llavida_core.backbone import BackboneOptions, ModuleKeys
 from llavida_core.backbones.base import HFBackbone, HFLoadedBackbone
 from llavida_core.backbones.pooling import resolve_tiler
 from llavida_core.errors import UserError
-from llavida_core.tiler import Tiler
+from llavida_core.tiler import PAPER_TILER, Tiler
 from llavida_plugins.llava_next.template import BOS, EOT, IMAGE, PAD, SPECIAL_TOKENS, Llama3Template
 
 # Small configs of the real architecture (CLIP ViT + LLaMA, untied LM head as in the 8B checkpoint).
@@ -68,7 +68,7 @@ def llama3_tokenizer(vocab: dict[str, int], merges: list[tuple[str, str]], chat_
 
 
 def tiler_settings(tiler: str | Tiler, tile_px: int) -> tuple[list[list[int]], int]:
-    """``(image_grid_pinpoints, spatial_pool_stride)`` for a tiler (or a built-in tiler's name)."""
+    """``(image_grid_pinpoints, spatial_pool_stride)`` for a tiler (or the options' default name)."""
     tiler = resolve_tiler(tiler)
     if not tiler.base_view:
         raise UserError(f"backbone llava_next option tiler: {tiler.name!r} has no base view, but LLaVA-NeXT "
@@ -136,7 +136,7 @@ class LlavaNextBackbone(HFBackbone):
     def preset_config(self, tokenizer, preset: str) -> dict:
         sizes = PRESET_SIZES[preset]
         vision = sizes["vision"]
-        pinpoints, stride = tiler_settings("anyres_2x2_pool2", vision["image_size"])
+        pinpoints, stride = tiler_settings(PAPER_TILER, vision["image_size"])
         text = {"model_type": "llama", "vocab_size": len(tokenizer), "max_position_embeddings": 8192,
                 "rms_norm_eps": 1e-5, "rope_parameters": {"rope_type": "default", "rope_theta": 500000.0},
                 "tie_word_embeddings": False, "bos_token_id": tokenizer.convert_tokens_to_ids(BOS),

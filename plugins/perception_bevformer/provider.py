@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Annotated, Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from llavida_core.detections import (
     DEFAULT_SCORE_THRESHOLD,
@@ -78,27 +78,23 @@ def _nusc_of(context: Any):
 class BEVFormerProvider(PerceptionProvider):
     name: ClassVar[str] = "bevformer"
     provides_future: ClassVar[bool] = False
+    options = BEVFormerOptions
 
-    def __init__(self, options: BEVFormerOptions | None = None) -> None:
-        self.options = options or BEVFormerOptions()
+    def __init__(self, settings: BEVFormerOptions | None = None) -> None:
+        self.settings = settings or BEVFormerOptions()
         self._submission: Submission | None = None
         self._checked_nusc: int | None = None
         self._scenes: dict[str, tuple[SceneTracks, list[str]]] = {}  # scene -> (tracks, missing tokens)
         self.missing_tokens: set[str] = set()  # samples asked for that the file lacks (allow_missing)
 
     # ------------------------------------------------------------ configuration
-    def configure(self, **options) -> BEVFormerProvider:
-        """A provider with these options (e.g. ``detections=path``); bad options -> UserError."""
-        try:
-            return BEVFormerProvider(BEVFormerOptions(**{**self.options.model_dump(), **options}))
-        except ValidationError as err:
-            first = err.errors()[0]
-            field = ".".join(str(p) for p in first["loc"]) or "options"
-            raise UserError(f"perception bevformer: option {field}: {first['msg']}") from None
+    def configure(self, settings: BEVFormerOptions) -> BEVFormerProvider:
+        """A fresh provider with ``settings``: its own caches, none shared with the registered one."""
+        return BEVFormerProvider(settings)
 
     def with_source(self, source: str) -> BEVFormerProvider:
-        """The builder's hook for ``--perception bevformer:FILE``: this provider reading ``FILE``."""
-        return self.configure(detections=source)
+        """``--perception bevformer:FILE``: this provider reading ``FILE`` (``perception_options`` go on top)."""
+        return self.configure(self.parse_options({"detections": source}))
 
     @property
     def source(self) -> str:
@@ -112,16 +108,16 @@ class BEVFormerProvider(PerceptionProvider):
             "provider": self.name,
             "detections": str(path),
             "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
-            "score_threshold": self.options.score_threshold,
-            "allow_missing": self.options.allow_missing,
-            "max_age_s": self.options.max_age_s,
+            "score_threshold": self.settings.score_threshold,
+            "allow_missing": self.settings.allow_missing,
+            "max_age_s": self.settings.max_age_s,
             "missing_samples": sorted(self.missing_tokens),
         }
 
     def _path(self) -> Path:
-        if self.options.detections is None:
+        if self.settings.detections is None:
             raise UserError("perception bevformer needs a detections file (--detections results_nusc.json)")
-        return Path(self.options.detections).resolve()
+        return Path(self.settings.detections).resolve()
 
     def submission(self) -> Submission:
         if self._submission is None:
@@ -137,7 +133,7 @@ class BEVFormerProvider(PerceptionProvider):
             self._checked_nusc = id(nusc)
         sample = nusc.get("sample", sample_token)
         tracks, missing = self._scene(nusc, sample["scene_token"])
-        if missing and not self.options.allow_missing:
+        if missing and not self.settings.allow_missing:
             scene_name = nusc.get("scene", sample["scene_token"])["name"]
             raise UserError(f"{sub.path}: sample {missing[0]!r} (scene {scene_name}) is missing from the "
                             f"detections file; allow missing samples (--allow-missing) to give them no objects")
@@ -153,7 +149,7 @@ class BEVFormerProvider(PerceptionProvider):
 
     def _scene(self, nusc, scene_token: str) -> tuple[SceneTracks, list[str]]:
         if scene_token not in self._scenes:
-            sub, opts = self.submission(), self.options
+            sub, opts = self.submission(), self.settings
             frames, missing = [], []
             for token in scene_sample_tokens(nusc, scene_token):
                 if token not in sub:
@@ -171,7 +167,7 @@ class BEVFormerProvider(PerceptionProvider):
         history_global = np.zeros((len(HISTORY_OFFSETS_S), 3))
         history_mask = np.zeros(len(HISTORY_OFFSETS_S), dtype=np.float32)
         for k, offset in enumerate(HISTORY_OFFSETS_S):
-            past = track.observation_near(now_s - offset, self.options.history_tolerance_s)
+            past = track.observation_near(now_s - offset, self.settings.history_tolerance_s)
             if past is not None:
                 history_global[k] = past.translation_global
                 history_mask[k] = 1.0

@@ -26,10 +26,9 @@ from pydantic import Field, model_validator
 
 from llavida_core.backbone import BackboneOptions, ModuleKeys
 from llavida_core.backbones.base import HFBackbone, HFLoadedBackbone
-from llavida_core.backbones.pooling import BUILTIN_TILERS, merged_pixel_budget
+from llavida_core.backbones.pooling import known_tiler, merged_pixel_budget
 from llavida_core.backbones.tokenizer import qwen2_tokenizer
 from llavida_core.template import ChatTemplate
-from llavida_core.tiler import Tiler
 
 PATCH_PIXELS = 14
 MERGE_PIXELS = 28  # 14 px patches merged 2x2
@@ -77,8 +76,9 @@ class QwenOptions(BackboneOptions):
 
     @model_validator(mode="after")
     def _budget(self):
-        if isinstance(self.tiler, Tiler) or self.tiler in BUILTIN_TILERS:  # another plugin's: checked at load
-            merged_pixel_budget(self.tiler, self.view_pixels, self.min_pixels)
+        tiler = known_tiler(self.tiler)
+        if tiler is not None:  # None: a registry name, checked when Registry.backbone_options puts it in
+            merged_pixel_budget(tiler, self.view_pixels, self.min_pixels)
         return self
 
 

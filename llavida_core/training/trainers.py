@@ -1,4 +1,10 @@
-"""The one module that touches transformers' ``Trainer`` (pinned: transformers 5.27.1, trl 1.20.0).
+"""The trainers and their arguments: the one module that touches transformers' ``Trainer`` (pinned:
+transformers 5.27.1, trl 1.20.0).
+
+Each stage's ``TrainingArguments`` subclass (:class:`SFTArguments`, :class:`TPOArguments`,
+:class:`GRPOArguments`) is built from its stage config by :func:`training_arguments`; the stage's own settings
+(λ, β, rpo_alpha, clip ε, μ) are the config's fields of the same name, and the trainers (the SFT collator for λ)
+read them from ``args``, as trl's trainers do.
 
 Three ``Trainer`` subclasses, overriding only public, documented extension points
 (``get_batch_samples``, ``compute_loss``, ``create_optimizer``, ``loss_is_scaled_for_ga``); GRPO with μ > 1 also
@@ -22,12 +28,13 @@ LR schedule, progress bar, torchrun/accelerate process groups.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import torch
 from transformers import Trainer, TrainerCallback, TrainingArguments
 
+from llavida_core.config import GRPOConfig, SFTConfig, TPOConfig
 from llavida_core.training.loss import (
     chosen_nll,
     dpo_loss,
@@ -58,38 +65,69 @@ def grad_accum_steps(global_batch: int, per_device_batch: int, processes: int) -
     return global_batch // per_step
 
 
+def _from_config(help: str):
+    """A field of a stage's arguments that :func:`training_arguments` copies from the stage config's field of the
+    same name. Its ``None`` only marks "set by the stage config" (a dataclass under ``TrainingArguments`` needs a
+    default): the pydantic config (:mod:`llavida_core.config`) is the one place a default is stated, so the two
+    schemas cannot drift."""
+    return field(default=None, metadata={"help": help})
+
+
 @dataclass
 class LlavidaArguments(TrainingArguments):
     """``TrainingArguments`` plus what our trainers read (trl's shape: its DPOConfig / GRPOConfig are such
-    subclasses): the learning rates of the vision tower and the projector beside ``learning_rate`` (the LLM's)."""
+    subclasses): the learning rates of the vision tower and the projector beside ``learning_rate`` (the LLM's).
+    Every field beyond ``TrainingArguments``' is the stage config's (:func:`_from_config`)."""
 
-    lr_vision: float = field(default=0.0, metadata={"help": "learning rate of the vision tower"})
-    lr_projector: float | None = field(default=None, metadata={"help": "of the projector; None = learning_rate"})
+    lr_vision: float = _from_config("learning rate of the vision tower")
+    lr_projector: float | None = _from_config("of the projector; None = learning_rate")
+
+
+@dataclass
+class SFTArguments(LlavidaArguments):
+    lambda_weight: float = _from_config("λ on the meta-action and trajectory spans (read by the SFT collator)")
 
 
 @dataclass
 class TPOArguments(LlavidaArguments):
-    beta: float = field(default=0.1, metadata={"help": "DPO temperature β"})
-    rpo_alpha: float = field(default=0.0, metadata={"help": "opt-in SFT term on y+ (trl's rpo_alpha); 0 = the paper"})
+    beta: float = _from_config("DPO temperature β")
+    rpo_alpha: float = _from_config("opt-in SFT term on y+ (trl's rpo_alpha); 0 = the paper")
 
 
 @dataclass
 class GRPOArguments(LlavidaArguments):
-    beta: float = field(default=0.04, metadata={"help": "KL weight to the reference"})
-    clip_eps: float = field(default=0.2, metadata={"help": "ratio clip ε"})
-    iterations: int = field(default=1, metadata={"help": "μ: optimizer steps per sampled batch"})
+    beta: float = _from_config("KL weight to the reference")
+    clip_eps: float = _from_config("ratio clip ε")
+    iterations: int = _from_config("μ: optimizer steps per sampled batch")
+
+
+# Each stage config's arguments, keyed by the config class (here, not on the config: config.py stays free of
+# transformers and below training/).
+STAGE_ARGUMENTS: dict[type, type[LlavidaArguments]] = {
+    SFTConfig: SFTArguments, TPOConfig: TPOArguments, GRPOConfig: GRPOArguments}
+_TRAINER_FIELDS = frozenset(f.name for f in fields(TrainingArguments))
+
+
+def stage_fields(cls: type[LlavidaArguments]) -> list[str]:
+    """The fields of ``cls`` that come from the stage config (all those ``TrainingArguments`` lacks)."""
+    return [f.name for f in fields(cls) if f.name not in _TRAINER_FIELDS]
+
+
+def arguments_class(cfg) -> type[LlavidaArguments]:
+    """The arguments class of the stage config ``cfg`` (of a subclass of one: its nearest)."""
+    for kind in type(cfg).__mro__:
+        if kind in STAGE_ARGUMENTS:
+            return STAGE_ARGUMENTS[kind]
+    stages = ", ".join(c.__name__ for c in STAGE_ARGUMENTS)
+    raise TypeError(f"{type(cfg).__name__} is not a stage config ({stages})")
 
 
 def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None = None) -> LlavidaArguments:
     """The arguments of the stage whose config ``cfg`` is (:class:`llavida_core.config.SFTConfig`,
-    ``TPOConfig``, ``GRPOConfig``); bf16 only where the GPU has it."""
-    from llavida_core.config import GRPOConfig, TPOConfig
-
-    cls, extra = LlavidaArguments, {}
-    if isinstance(cfg, TPOConfig):
-        cls, extra = TPOArguments, {"beta": cfg.beta, "rpo_alpha": cfg.rpo_alpha}
-    elif isinstance(cfg, GRPOConfig):
-        cls, extra = GRPOArguments, {"beta": cfg.beta, "clip_eps": cfg.clip_eps, "iterations": cfg.iterations}
+    ``TPOConfig``, ``GRPOConfig``): its class's :func:`stage_fields` copied from ``cfg`` by name, the
+    ``TrainingArguments`` ones translated below; bf16 only where the GPU has it."""
+    cls = arguments_class(cfg)
+    own = {name: getattr(cfg, name) for name in stage_fields(cls)}
     cuda = torch.cuda.is_available()
     bf16 = bf16_supported() if cfg.bf16 == "auto" else bool(cfg.bf16)
     checkpointing = gradient_checkpointing(cfg, cuda=cuda)
@@ -102,8 +140,6 @@ def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None 
         kwargs["max_steps"] = cfg.max_steps
     return cls(
         output_dir=str(output_dir),
-        lr_vision=cfg.lr_vision,
-        lr_projector=cfg.lr_projector,
         per_device_train_batch_size=cfg.per_device_batch,
         gradient_accumulation_steps=grad_accum_steps(cfg.global_batch, cfg.per_device_batch, world()),
         num_train_epochs=float(cfg.epochs),
@@ -128,7 +164,7 @@ def training_arguments(cfg, output_dir, *, seed: int, disable_tqdm: bool | None 
         ddp_find_unused_parameters=False,
         average_tokens_across_devices=False,  # we gather Σw ourselves (get_batch_samples)
         disable_tqdm=disable_tqdm,
-        **extra,
+        **own,
         **kwargs,
     )
 
