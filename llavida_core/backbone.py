@@ -165,16 +165,9 @@ class Backbone(abc.ABC):
         if options is None:
             return self.options()
         if isinstance(options, dict):
-            from pydantic import ValidationError
+            from llavida_core.plugin_options import validate_options
 
-            from llavida_core.errors import UserError
-
-            try:
-                return self.options(**options)
-            except ValidationError as err:
-                first = err.errors()[0]
-                raise UserError(f"backbone {self.name} option {'.'.join(map(str, first['loc']))}: "
-                                f"{first['msg']}") from None
+            return validate_options(self.options, options, f"backbone {self.name}")  # the other kinds' wording
         return options
 
     @abc.abstractmethod

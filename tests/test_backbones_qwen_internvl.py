@@ -119,7 +119,7 @@ def test_prefix_stable_with_a_system_message(reg, name):
 
 def test_options_are_validated(reg):
     qwen = reg.backbone("qwen25vl")
-    with pytest.raises(UserError, match="option colour"):
+    with pytest.raises(UserError, match=r"^backbone qwen25vl has no option 'colour' \(known: dtype, "):
         qwen.preset("test", options={"colour": "red"})
     with pytest.raises(UserError, match="unknown tiler 'tiles9'"):
         reg.backbone_options(qwen, {"tiler": "tiles9"})
