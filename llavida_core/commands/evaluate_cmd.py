@@ -45,6 +45,34 @@ def _check_outputs(output: Path | None, report: Path | None, inputs: list) -> No
         check_output_dir(report, "--report", inputs=inputs, files=REPORT_FILES)
 
 
+def _protocols(given: list[str] | None) -> tuple[str, ...]:
+    """--protocol (repeatable), checked; none given: both."""
+    from llavida_core.evaluation.metrics import PROTOCOLS
+
+    protocols = tuple(given or ()) or PROTOCOLS
+    for p in protocols:
+        if p not in PROTOCOLS:
+            raise UserError(f"unknown protocol {p!r}; known: {', '.join(PROTOCOLS)}")
+    return protocols
+
+
+def _warn_incomplete(evaluation, total: int) -> None:
+    """On stderr: how many GT tokens are missing or unparsed, and the first five reasons."""
+    cov = evaluation.out["coverage"]
+    if not cov["complete"]:
+        print(f"warning: incomplete: {cov['missing']} missing, {cov['unparsed']} unparsed of {total} GT tokens",
+              file=sys.stderr)
+        for token, reason in list(evaluation.unparsed_reasons.items())[:5]:
+            print(f"  unparsed {token}: {reason}", file=sys.stderr)
+
+
+def _print_summary(out: dict, name: str, baselines, total: int, others, output, report) -> None:
+    from llavida_core.summary import evaluate_summary
+
+    for line in evaluate_summary(out, name, baselines, total=total, others=others, output=output, report=report):
+        typer.echo(line)
+
+
 def evaluate_command(
     predictions: Annotated[
         Path, typer.Option("--predictions", help="JSON {token: six (x, y) waypoints}, JSONL, or a "
@@ -87,14 +115,10 @@ def evaluate_command(
     """Score predictions under the ST-P3 and UniAD protocols (docs/metrics.md); ends with a summary (avg L2,
     parse rate, constant velocity on the same samples) unless --json."""
     from llavida_core.evaluation import load_gt, load_predictions, run_evaluation, write_report
-    from llavida_core.evaluation.metrics import PROTOCOLS
     from llavida_core.io import dumps, write_json
     from llavida_core.paths import dataset_inputs
 
-    protocols = tuple(protocol or ()) or PROTOCOLS
-    for p in protocols:
-        if p not in PROTOCOLS:
-            raise UserError(f"unknown protocol {p!r}; known: {', '.join(PROTOCOLS)}")
+    protocols = _protocols(protocol)
     others = _parse_compare(compare or [], name)
     gt_inputs = dataset_inputs(gt_dir) if gt_format == "llavida" and gt_dir.is_dir() else [gt_dir]
     _check_outputs(output, report, [predictions, *gt_inputs, *dataset_inputs(dataset),
@@ -103,14 +127,7 @@ def evaluate_command(
     preds = load_predictions(predictions, gt.tokens)  # entries of other tokens are counted, not kept
     evaluation = run_evaluation(preds, gt, protocols, allow_missing)
     out = evaluation.out
-    cov = out["coverage"]
-    if not cov["complete"]:
-        print(
-            f"warning: incomplete: {cov['missing']} missing, {cov['unparsed']} unparsed of {len(gt)} GT tokens",
-            file=sys.stderr,
-        )
-        for token, reason in list(evaluation.unparsed_reasons.items())[:5]:
-            print(f"  unparsed {token}: {reason}", file=sys.stderr)
+    _warn_incomplete(evaluation, len(gt))
     paired = _pair_with_others(evaluation, gt, output, name, compare or [])
     if output is not None:
         write_json(output, out)
@@ -121,11 +138,8 @@ def evaluate_command(
     if as_json:
         typer.echo(dumps(out, indent=2))
         return
-    from llavida_core.summary import evaluate_summary
-
     baselines = _baselines_to_beat(gt_dir if gt_format == "llavida" else None, split, gt, evaluation, protocols)
-    for line in evaluate_summary(out, name, baselines, total=len(gt), others=others, output=output, report=report):
-        typer.echo(line)
+    _print_summary(out, name, baselines, len(gt), others, output, report)
 
 
 def _pair_with_others(evaluation, gt, output: Path | None, name: str, compare: list[str]) -> list[str]:

@@ -57,6 +57,44 @@ def load_backbone(registry, backbone: str | None, preset: str | None, model: str
     return loaded, model_dir
 
 
+def _check_paths(dataset: Path | None, output: Path | None, model: str | None, tokens) -> None:
+    """--dataset and --output given, the output none of the inputs (before anything is loaded)."""
+    from llavida_core.paths import check_output_file, dataset_inputs
+
+    if dataset is None:
+        raise UserError("--dataset is required")
+    if output is None:
+        raise UserError("--output is required")
+    token_files = [t[1:] for t in tokens or () if t.startswith("@")]
+    check_output_file(output, inputs=[*dataset_inputs(dataset), model if model and Path(model).is_dir() else None,
+                                      *token_files])
+
+
+def _checked_dataset(dataset: Path, limit: int | None, subset: str):
+    """The dataset, once --limit and --subset are checked."""
+    from llavida_core.data.dataset import load_dataset
+
+    if limit is not None:
+        check_range(limit, "--limit", 1, MAX_SAMPLES)
+    if subset not in SUBSETS:
+        raise UserError(f"--subset must be one of {', '.join(SUBSETS)}, not {subset!r}")
+    if not (dataset / "metadata.json").is_file():
+        raise UserError(f"dataset not found: {dataset / 'metadata.json'}")
+    return load_dataset(dataset)
+
+
+def _summarize(rows: list[dict], output: Path, options, trained, preset) -> None:
+    """One JSON line on stderr (samples, parsed, mode), then the parse warning if the answers call for one."""
+    from llavida_core.inference.predict import parse_warning
+
+    parsed = sum(r["trajectory"] is not None for r in rows)
+    print(json.dumps({"output": str(output), "samples": len(rows), "parsed": parsed, "mode": options.mode,
+                      "kv_cache": options.kv_cache}), file=sys.stderr)
+    warning = parse_warning(rows, options.mode, options.new_tokens, trained, preset)
+    if warning:
+        print(warning, file=sys.stderr)
+
+
 def predict_command(
     ctx: typer.Context,
     backbone: Annotated[str | None, typer.Option("--backbone", help="Backbone plugin name (default: the one "
@@ -92,12 +130,10 @@ def predict_command(
     """Greedy answers on a dataset split -> JSONL {token, text, trajectory, meta_actions, prefill_ms,
     rollout_ms, output_tokens}, which `llavida evaluate --predictions` reads."""
     from llavida_core.cli import get_registry
-    from llavida_core.data.dataset import load_dataset
     from llavida_core.inference.predict import (
         PredictOptions,
         check_model_options,
         parse_tokens,
-        parse_warning,
         predict,
         resolve_mode,
         select_samples,
@@ -105,39 +141,21 @@ def predict_command(
     )
     from llavida_core.io import write_jsonl
     from llavida_core.modelio.samples import pick
-    from llavida_core.paths import check_output_file, dataset_inputs
 
-    if dataset is None:
-        raise UserError("--dataset is required")
-    if output is None:
-        raise UserError("--output is required")
-    token_files = [t[1:] for t in tokens or () if t.startswith("@")]
-    check_output_file(output, inputs=[*dataset_inputs(dataset), model if model and Path(model).is_dir() else None,
-                                      *token_files])
+    _check_paths(dataset, output, model, tokens)
     trained = trained_with(model) if preset is None else None
     mode = resolve_mode(mode, trained)  # before the data and the model are loaded
     options = PredictOptions(mode=mode, kv_cache=kv_cache, batch_size=batch_size, max_new_tokens=max_new_tokens,
                              timings=timings)
     options.check()
-    if limit is not None:
-        check_range(limit, "--limit", 1, MAX_SAMPLES)
-    if subset not in SUBSETS:
-        raise UserError(f"--subset must be one of {', '.join(SUBSETS)}, not {subset!r}")
-    if not (dataset / "metadata.json").is_file():
-        raise UserError(f"dataset not found: {dataset / 'metadata.json'}")
-    ds = load_dataset(dataset)
+    ds = _checked_dataset(dataset, limit, subset)
     samples = pick(select_samples(ds, split, parse_tokens(tokens)), limit, subset)
     if model is not None and Path(model).is_dir():
         check_model_options(model, ds)  # before the (slow) model load
     loaded, _ = load_backbone(get_registry(ctx), backbone, preset, model, seed=seed, dtype=dtype, device=device)
     rows = predict(loaded, samples, options)
     write_jsonl(output, rows)
-    parsed = sum(r["trajectory"] is not None for r in rows)
-    print(json.dumps({"output": str(output), "samples": len(rows), "parsed": parsed, "mode": mode,
-                      "kv_cache": kv_cache}), file=sys.stderr)
-    warning = parse_warning(rows, mode, options.new_tokens, trained, preset)
-    if warning:
-        print(warning, file=sys.stderr)
+    _summarize(rows, output, options, trained, preset)
 
 
 def register(app: typer.Typer) -> None:

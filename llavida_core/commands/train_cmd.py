@@ -15,6 +15,33 @@ def _default_output(backbone: str, preset: str | None, model: str | None, seed: 
     return Path("runs") / (f"{backbone}-{source}" + (f"-s{seed}" if seed else ""))
 
 
+def _overrides(flags: dict, dataroot, version, eval_perception, detections, report_to, sets) -> dict:
+    """The config layer of train's flags (``None``: not given), ``--set`` on top."""
+    from llavida_core.config import deep_merge, parse_sets
+
+    overrides: dict = dict(flags)
+    data: dict = {}
+    if dataroot is not None:
+        data["dataroot"] = str(Path(dataroot).resolve())
+    if version is not None:
+        data["version"] = version
+    if data:
+        overrides["data"] = data
+    if detections is not None and eval_perception is None:
+        raise UserError("--detections goes with --eval-perception NAME")
+    if eval_perception is not None:
+        if detections is not None and not detections.is_file():
+            raise UserError(f"--detections not found: {detections}")
+        source = f"{eval_perception}:{detections.resolve()}" if detections is not None else eval_perception
+        overrides["eval"] = {"perception": source}
+    if report_to is not None:
+        loggers = [] if report_to.strip() == "none" else [n.strip() for n in report_to.split(",") if n.strip()]
+        overrides["sft"] = {"report_to": loggers}
+        overrides["tpo"] = {"report_to": loggers}
+        overrides["grpo"] = {"report_to": loggers}
+    return deep_merge({k: v for k, v in overrides.items() if v is not None}, parse_sets(sets))
+
+
 def train_command(
     ctx: typer.Context,
     backbone: str = typer.Option(None, "--backbone", help="Backbone plugin name (see `llavida plugins list`)."),
@@ -45,7 +72,7 @@ def train_command(
 ):
     """Run the LLaViDA recipe: dataset, SFT, TPO pairs, TPO (or GRPO), evaluation with baselines."""
     from llavida_core.cli import get_registry
-    from llavida_core.config import deep_merge, parse_sets, resolve
+    from llavida_core.config import resolve
     from llavida_core.training.pipeline import is_main, parse_stages
     from llavida_core.training.seeds import parse_seeds, run_seeds
     from llavida_core.training.stages import check_run, run_recipe
@@ -58,27 +85,8 @@ def train_command(
     names = parse_stages(stages)
     if preset is not None and preset not in ("test", "tiny"):
         raise UserError(f"--preset must be test or tiny, not {preset!r}")
-    overrides: dict = {"backbone": backbone, "preset": preset, "model": model, "seed": seed}
-    data: dict = {}
-    if dataroot is not None:
-        data["dataroot"] = str(Path(dataroot).resolve())
-    if version is not None:
-        data["version"] = version
-    if data:
-        overrides["data"] = data
-    if detections is not None and eval_perception is None:
-        raise UserError("--detections goes with --eval-perception NAME")
-    if eval_perception is not None:
-        if detections is not None and not detections.is_file():
-            raise UserError(f"--detections not found: {detections}")
-        source = f"{eval_perception}:{detections.resolve()}" if detections is not None else eval_perception
-        overrides["eval"] = {"perception": source}
-    if report_to is not None:
-        loggers = [] if report_to.strip() == "none" else [n.strip() for n in report_to.split(",") if n.strip()]
-        overrides["sft"] = {"report_to": loggers}
-        overrides["tpo"] = {"report_to": loggers}
-        overrides["grpo"] = {"report_to": loggers}
-    overrides = deep_merge({k: v for k, v in overrides.items() if v is not None}, parse_sets(sets))
+    overrides = _overrides(dict(backbone=backbone, preset=preset, model=model, seed=seed), dataroot, version,
+                           eval_perception, detections, report_to, sets)
     cfg = resolve(file=config, overrides=overrides, profile=profile)
     registry = get_registry(ctx)
     check_run(cfg, registry)

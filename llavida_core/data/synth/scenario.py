@@ -412,6 +412,42 @@ class _Occupancy:
         self.d_hi = np.vstack([self.d_hi, d_hi])
 
 
+def _scripted_agents(script: Script, ego: EgoTrack, offsets, s_e, add, rng) -> dict:
+    """The agents the script asks for (the stopped car the ego brakes for and its queue, a lead vehicle), placed
+    with ``add`` before the others; returns their notes."""
+    notes: dict = {}
+    if script.stopped_obstacle:
+        # The car the ego brakes for: stopped in the ego's final lane, a few metres ahead of its stop point.
+        s_stop = float(ego.s[-1])
+        d_final = offsets(s_stop)
+        gap = _u(rng, 2.0, 4.0)
+        category = "vehicle.car"
+        l_car = SIZES[category][1]
+        s_obs = s_stop + EGO_CENTRE_AHEAD_M + EGO_LENGTH_M / 2 + gap + l_car / 2
+        a = add("obstacle", category, s_obs, d_final, 0.0, moving=False, color=(200, 40, 40), force=True)
+        notes["obstacle"] = {"agent": a.key, "gap_m": round(gap, 3), "s_m": round(s_obs - s_stop, 3)}
+        # A queue: a second stopped car in front of it.
+        add("obstacle", "vehicle.car", s_obs + l_car + _u(rng, 1.5, 3.0) + 0.1, d_final, 0.0, moving=False)
+    if script.lead_vehicle:
+        gap = _u(rng, 9.0, 15.0)
+        s_lead = s_e + EGO_CENTRE_AHEAD_M + EGO_LENGTH_M / 2 + gap + SIZES["vehicle.car"][1] / 2
+        a = add("lead", "vehicle.car", s_lead, offsets(0.0), 0.0, moving=True)
+        if a is not None:
+            notes["lead_vehicle"] = {"agent": a.key, "gap_m": round(gap, 3)}
+    return notes
+
+
+def _agent_color(kind: str, category: str, rng):
+    """Render colour of a sampled agent (None: a random car colour, drawn by ``add``)."""
+    if kind in ("walking", "standing"):
+        return ((60, 60, 140), (150, 40, 40), (40, 110, 60), (90, 90, 90))[int(rng.integers(4))]
+    if kind == "static":
+        return (255, 120, 0) if category.endswith("trafficcone") else (200, 200, 200)
+    if kind == "cyclist":
+        return (20, 160, 170)
+    return None
+
+
 def place_agents(script: Script, road, ego: EgoTrack, offsets, density: int, rng) -> tuple[list, dict]:
     """Agents of the scene. ``density``: about how many stand within ANNOTATION_RANGE_M of the ego."""
     t_grid = np.round(np.arange(0.0, SCENE_END_S + AGENT_DT / 2, AGENT_DT), 6)
@@ -442,24 +478,7 @@ def place_agents(script: Script, road, ego: EgoTrack, offsets, density: int, rng
         agents.append(agent)
         return agent
 
-    if script.stopped_obstacle:
-        # The car the ego brakes for: stopped in the ego's final lane, a few metres ahead of its stop point.
-        s_stop = float(ego.s[-1])
-        d_final = offsets(s_stop)
-        gap = _u(rng, 2.0, 4.0)
-        category = "vehicle.car"
-        l_car = SIZES[category][1]
-        s_obs = s_stop + EGO_CENTRE_AHEAD_M + EGO_LENGTH_M / 2 + gap + l_car / 2
-        a = add("obstacle", category, s_obs, d_final, 0.0, moving=False, color=(200, 40, 40), force=True)
-        notes["obstacle"] = {"agent": a.key, "gap_m": round(gap, 3), "s_m": round(s_obs - s_stop, 3)}
-        # A queue: a second stopped car in front of it.
-        add("obstacle", "vehicle.car", s_obs + l_car + _u(rng, 1.5, 3.0) + 0.1, d_final, 0.0, moving=False)
-    if script.lead_vehicle:
-        gap = _u(rng, 9.0, 15.0)
-        s_lead = s_e + EGO_CENTRE_AHEAD_M + EGO_LENGTH_M / 2 + gap + SIZES["vehicle.car"][1] / 2
-        a = add("lead", "vehicle.car", s_lead, offsets(0.0), 0.0, moving=True)
-        if a is not None:
-            notes["lead_vehicle"] = {"agent": a.key, "gap_m": round(gap, 3)}
+    notes.update(_scripted_agents(script, ego, offsets, s_e, add, rng))
 
     span_t = t_grid
     for kind, share in GROUPS:
@@ -473,14 +492,7 @@ def place_agents(script: Script, road, ego: EgoTrack, offsets, density: int, rng
                 rel = s_e - speed * span_t
                 s0 = _u(rng, rel.min() - ANNOTATION_RANGE_M, rel.max() + ANNOTATION_RANGE_M)
                 s = s0 + speed * span_t
-                color = None
-                if kind in ("walking", "standing"):
-                    color = ((60, 60, 140), (150, 40, 40), (40, 110, 60), (90, 90, 90))[int(rng.integers(4))]
-                elif kind == "static":
-                    color = (255, 120, 0) if category.endswith("trafficcone") else (200, 200, 200)
-                elif kind == "cyclist":
-                    color = (20, 160, 170)
-                if add(kind, category, s, d, yaw_offset, moving, color=color) is not None:
+                if add(kind, category, s, d, yaw_offset, moving, color=_agent_color(kind, category, rng)) is not None:
                     break
     return agents, notes
 
