@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import re
 import sys
-import textwrap
 import types
 
 import numpy as np
@@ -308,21 +307,6 @@ def test_a_build_with_a_provider_returning_malformed_objects_stops_with_one_line
 
 
 # ---------------------------------------------------------------- the operator switches
-@pytest.fixture
-def modules(tmp_path, monkeypatch):
-    """Write importable plugin modules into a folder on sys.path: ``modules(name=source)``."""
-    monkeypatch.syspath_prepend(str(tmp_path))
-
-    def write(**sources):
-        for name, source in sources.items():
-            (tmp_path / f"{name}.py").write_text(textwrap.dedent(source))
-        return tmp_path
-
-    yield write
-    for path in tmp_path.glob("*.py"):
-        sys.modules.pop(path.stem, None)
-
-
 BROKEN = "raise ImportError('cannot import name cuda_kernels')\n"
 
 

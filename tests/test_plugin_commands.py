@@ -9,7 +9,6 @@ import os
 import re
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import pytest
@@ -53,20 +52,6 @@ def test_the_built_in_commands_are_the_readme_table():
     app = make_app()
     assert tree(app) == table
     assert sorted(command_names(app)) == sorted(table)  # the reader of the duplicate check sees each once
-
-
-@pytest.fixture
-def modules(tmp_path, monkeypatch):
-    """Importable plugin modules in a folder on sys.path: ``modules(name=source)``."""
-    monkeypatch.syspath_prepend(str(tmp_path))
-
-    def write(**sources):
-        for name, source in sources.items():
-            (tmp_path / f"{name}.py").write_text(textwrap.dedent(source))
-
-    yield write
-    for path in tmp_path.glob("*.py"):
-        sys.modules.pop(path.stem, None)
 
 
 def test_a_local_plugin_module_adds_a_command_that_runs(monkeypatch, capsys):
