@@ -65,7 +65,8 @@ class L2Reward(Reward):
     name = "l2"
     horizon_indices = (1, 3, 5)
 
-    def distance(self, parsed: ParsedAnswer, gt_traj) -> float | None:
+    def mean_l2(self, parsed: ParsedAnswer, gt_traj) -> float | None:
+        """d_k in metres (``ComposedReward.distance`` is the ranking of a whole reward, this is one answer's L2)."""
         if parsed.trajectory is None:
             return None
         idx = list(self.horizon_indices)
@@ -73,7 +74,7 @@ class L2Reward(Reward):
         return float(np.linalg.norm(err, axis=1).mean())
 
     def score(self, answer, target):
-        d = self.distance(answer, target.gt_traj)
+        d = self.mean_l2(answer, target.gt_traj)
         return None if d is None else -d
 
 
