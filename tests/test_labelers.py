@@ -438,6 +438,29 @@ def test_labeler_train_refuses_a_bad_expert_file_in_one_line(built_ds, tmp_path,
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("foreign", [{"model.safetensors": b"a user's weights"},
+                                     {"config.json": b'{"model_type": "qwen2"}', "model.safetensors": b"w"},
+                                     {"accuracy.json": b"{}"}])
+def test_labeler_train_never_overwrites_files_it_did_not_write(built_ds, tmp_path, capsys, foreign):  # noqa: F811
+    out = tmp_path / "user-model"
+    out.mkdir()
+    for name, data in foreign.items():
+        (out / name).write_bytes(data)
+    code = run_cli(["labeler", "train", "--dataset", str(built_ds), "--output", str(out), *FAST])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.count("\n") == 0 and "was not written by `llavida labeler train`" in err
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == foreign
+
+
+def test_labeler_train_reruns_into_its_own_folder(trained, built_ds, tmp_path, capsys):  # noqa: F811
+    import shutil
+
+    again = tmp_path / "again"
+    shutil.copytree(trained, again)
+    assert run_cli(["labeler", "train", "--dataset", str(built_ds), "--output", str(again), *FAST]) == 0
+    assert (again / "model.safetensors").read_bytes() == (trained / "model.safetensors").read_bytes()  # seeded
+
+
 # ---------------------------------------------------------------- ablate --labelers
 @pytest.mark.slow
 def test_ablate_labelers_trains_the_recipe_on_each_labelers_dataset(trained, tmp_path, capsys):

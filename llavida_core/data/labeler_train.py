@@ -11,6 +11,7 @@ model's and, on the same intervals, the rule-based labeler's with the dataset's 
 from __future__ import annotations
 
 import hashlib
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -202,12 +203,31 @@ def save(out_dir: Path, net, settings: TrainSettings, trained: dict) -> dict:
     return config
 
 
+def check_own_folder(out_dir: Path) -> None:
+    """Refuse, before any work, to overwrite ``model.safetensors`` / ``config.json`` / ``accuracy.json`` in a folder
+    whose ``config.json`` does not prove an earlier ``labeler train`` wrote them (a user's model is never lost)."""
+    present = [n for n in (WEIGHTS_FILE, CONFIG_FILE, ACCURACY_FILE) if (out_dir / n).exists() or
+               (out_dir / n).is_symlink()]
+    if not present:
+        return
+    config = out_dir / CONFIG_FILE
+    try:
+        own = (config.is_file() and not config.is_symlink() and config.stat().st_size < 1 << 20
+               and json.loads(config.read_text(encoding="utf-8")).get("format") == FORMAT)
+    except (OSError, ValueError, AttributeError):
+        own = False
+    if not own:
+        raise UserError(f"--output {out_dir}: its {present[0]} was not written by `llavida labeler train`; "
+                        f"choose another folder (nothing was written)")
+
+
 def train_labeler(dataset_dir, expert_file, out_dir, settings: TrainSettings) -> dict:
     """Fit, score and save; returns ``accuracy.json``'s content."""
     from llavida_core.paths import check_output_dir, dataset_inputs
 
     out_dir = check_output_dir(out_dir, "--output", inputs=[*dataset_inputs(dataset_dir), expert_file],
                                files=(WEIGHTS_FILE, CONFIG_FILE, ACCURACY_FILE))
+    check_own_folder(out_dir)
     t0 = time.perf_counter()
     train, held, chosen, thresholds = load_splits(dataset_dir, expert_file, settings)
     x, missing, y_lat, y_lon, _ = train.intervals()
