@@ -21,13 +21,15 @@ class AppState:
     disabled: list[str] = field(default_factory=list)
     trace: bool = False
     _registry: object = None
+    _pm: object = None  # the plugin manager the commands came from, when built with these switches
 
     @property
     def registry(self):
         if self._registry is None:
-            from llavida_core.plugins import load_registry
+            from llavida_core.plugins import load_registry, registry_of
 
-            self._registry = load_registry(disabled=self.disabled, trace=self.trace or None)
+            self._registry = registry_of(self._pm) if self._pm is not None else \
+                load_registry(disabled=self.disabled, trace=self.trace or None)
         return self._registry
 
 
@@ -60,7 +62,7 @@ def make_app(registry=None, *, disabled: list[str] | tuple = (), trace: bool = F
     """Build the CLI: the commands of the plugins that ``disabled`` (``--disable-plugin``) and the environment
     leave on. ``registry`` (a :class:`llavida_core.plugins.Registry`, for tests): its plugins' commands, and
     the registry the commands use."""
-    from llavida_core.plugins import add_commands, make_plugin_manager
+    from llavida_core.plugins import add_commands, make_plugin_manager, plugin_environment
 
     app = typer.Typer(name="llavida", no_args_is_help=True, add_completion=False,
                       help="Vision-language models as trajectory planners (LLaViDA).",
@@ -72,9 +74,13 @@ def make_app(registry=None, *, disabled: list[str] | tuple = (), trace: bool = F
               trace_plugins: bool = typer.Option(False, "--trace-plugins", help="Trace every hook call to stderr."),
               version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
                                            help="Print llavida's version and exit.")):
-        ctx.obj = AppState(disabled=list(disable_plugin), trace=trace_plugins, _registry=registry)
+        # the switches as main read them and the same environment: the commands' manager serves the registry
+        same = list(disable_plugin) == list(disabled) and trace_plugins == trace and plugin_environment() == built
+        ctx.obj = AppState(disabled=list(disable_plugin), trace=trace_plugins, _registry=registry,
+                           _pm=pm if same and registry is None else None)
 
     pm = registry.pm if registry is not None else make_plugin_manager(disabled=disabled, trace=trace or None)
+    built = plugin_environment()
     add_commands(pm, app, command_names)
     return app
 

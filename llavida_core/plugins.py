@@ -303,7 +303,17 @@ def _env_modules(pm: pluggy.PluginManager, names: list[str]) -> list[tuple[objec
 
 def load_registry(**kwargs) -> Registry:
     """Plugin manager + everything its plugins registered."""
-    return _collect(make_plugin_manager(**kwargs))
+    return registry_of(make_plugin_manager(**kwargs))
+
+
+def plugin_environment() -> tuple:
+    """The environment a plugin manager is built from (a manager built under another one is not reused)."""
+    return tuple(os.environ.get(name) for name in (ALLOWLIST_ENV, MODULES_ENV, TRACE_ENV))
+
+
+def registry_of(pm: pluggy.PluginManager) -> Registry:
+    """Everything the plugins of ``pm`` registered (the CLI's: the manager its commands came from)."""
+    return _collect(pm)
 
 
 CORE_PLUGIN = "core"

@@ -127,3 +127,20 @@ def test_a_plugin_whose_commands_fail_is_one_line_naming_it(source, message, mod
     assert err.startswith(f"error: {message}") and err.count("\n") == 1, err
     assert run_cli(["--disable-plugin", "cmd_bad", "--help"]) == 0
     assert "synth-nuscenes" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("switches, managers", [([], 1), (["--disable-plugin", "perception_bevformer"], 1)])
+def test_a_command_uses_the_plugin_manager_its_commands_came_from(monkeypatch, capsys, switches, managers):
+    """The registry of a command is collected from the manager ``main`` built for the commands (one scan of the
+    installed plugins per call), with the same switches honoured."""
+    import json
+
+    from llavida_core import plugins
+
+    made = []
+    real = plugins.make_plugin_manager
+    monkeypatch.setattr(plugins, "make_plugin_manager", lambda **kw: made.append(kw) or real(**kw))
+    assert run_cli([*switches, "plugins", "list", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert len(made) == managers
+    assert ("perception_bevformer" in {r["plugin"] for r in rows}) is not bool(switches)
