@@ -130,6 +130,9 @@ class SFTConfig(TrainCommon):
     # val samples used to rank checkpoints; None = all
     select_max_samples: int | None = Field(None, ge=1, le=MAX_SAMPLES)
     select_subset: Literal["first", "spread"] = "first"  # which select_max_samples (as eval.subset)
+    # Opt-in (not the paper's): this many train scenes (a choice seeded by the run's seed) are left out of SFT
+    # and are where TPO / GRPO draw their prompts (llavida_core/training/holdout.py). 0 = every scene for both.
+    rl_holdout_scenes: int = Field(0, ge=0, le=MAX_SAMPLES)
 
 
 def _check_from_sft(cfg: TrainCommon, stage: str) -> None:

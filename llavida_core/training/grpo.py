@@ -95,7 +95,7 @@ def run_grpo(ctx) -> None:
     cfg, rt = ctx.config, ctx.runtime
     g = cfg.grpo
     work: Path = ctx.work
-    prompts = pick_prompts(rt.samples("train"), g.max_prompts, cfg.seed)
+    prompts = pick_prompts(rt.samples("train"), g.max_prompts, cfg.seed, cfg.sft.rl_holdout_scenes)
     if not prompts:
         from llavida_core.errors import UserError
 

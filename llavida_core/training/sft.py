@@ -17,6 +17,7 @@ from llavida_core.io import write_json
 from llavida_core.modelio import saved
 from llavida_core.modelio.samples import encode_sample
 from llavida_core.training.data import EncodedDataset, SFTCollator, TokenCounter, sequence_length
+from llavida_core.training.holdout import split_train
 
 STANDSTILL = np.zeros((6, 2))
 
@@ -126,6 +127,7 @@ def run_sft(ctx) -> None:
     train = rt.samples("train")
     if not train:
         raise UserError(f"{dataset.root}: the train split has no records")
+    train, _, held_out = split_train(train, cfg.sft.rl_holdout_scenes, cfg.seed)
     loaded = rt.initial_model()
     base_dir = rt.base_model_dir(loaded, work)
     model_info = prepare_model(loaded, backbone.module_keys, cfg.sft)
@@ -163,4 +165,4 @@ def run_sft(ctx) -> None:
         # this process's tokens x processes (each process sees its share of every global batch)
         "tokens": counter.tokens * processes, "tokens_per_s": round(counter.tokens * processes / seconds, 1)
         if seconds > 0 and not resume else None,
-        "processes": processes, "model": model_info, "log": trainer.state.log_history})
+        "processes": processes, "model": model_info, "rl_holdout_scenes": held_out, "log": trainer.state.log_history})

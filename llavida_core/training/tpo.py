@@ -20,6 +20,7 @@ from llavida_core.io import write_json, write_jsonl
 from llavida_core.modelio import saved
 from llavida_core.modelio.samples import Sample, load_images
 from llavida_core.training.data import EncodedDataset, PairCollator, TokenCounter, sequence_length
+from llavida_core.training.holdout import split_train
 from llavida_core.training.pairs import (
     build_pair,
     read_pairs,
@@ -30,9 +31,10 @@ from llavida_core.training.pairs import (
 )
 
 
-def pick_prompts(samples: list[Sample], max_prompts: int | None, seed: int) -> list[Sample]:
-    """Training prompts with a complete GT mask; a seeded subset (in record order) when capped."""
-    usable = [s for s in samples if s.complete_gt]
+def pick_prompts(samples: list[Sample], max_prompts: int | None, seed: int, holdout_scenes: int = 0) -> list[Sample]:
+    """Training prompts with a complete GT mask (from the scenes SFT left out, ``sft.rl_holdout_scenes``);
+    a seeded subset (in record order) when capped."""
+    usable = [s for s in split_train(samples, holdout_scenes, seed)[1] if s.complete_gt]
     if max_prompts is None or len(usable) <= max_prompts:
         return usable
     rng = np.random.default_rng(seed)
@@ -49,7 +51,7 @@ def run_pairs(ctx) -> None:
 
     cfg, rt = ctx.config, ctx.runtime
     ref = rt.load_stage_model("sft")
-    prompts = pick_prompts(rt.samples("train"), cfg.tpo.max_prompts, cfg.seed)
+    prompts = pick_prompts(rt.samples("train"), cfg.tpo.max_prompts, cfg.seed, cfg.sft.rl_holdout_scenes)
     encoded, prefix = encode_prompts(ref, prompts, direct_prefill=False)
     t0 = time.perf_counter()
     # Every process samples its share of the batches (the same batches and seeds as one process), then all
@@ -96,7 +98,7 @@ def run_pairs(ctx) -> None:
     write_json(ctx.work / "summary.json", {
         **summarize(rows, drops, len(prompts)), "k": cfg.tpo.k, "temperature": cfg.tpo.temperature,
         "reward": cfg.tpo.reward if not cfg.rewards else [t.model_dump() for t in cfg.rewards], "unparsed": cfg.tpo.unparsed, "min_gap_m": cfg.tpo.min_gap_m,
-        "rejected": cfg.tpo.rejected, "samples": n_texts,
+        "rejected": cfg.tpo.rejected, "samples": n_texts, "rl_holdout_scenes": cfg.sft.rl_holdout_scenes,
         "sample_parse_rate": parsed / n_texts if n_texts else None, "sampling_seconds": round(seconds, 2),
         "reference": "sft/model"})
 
