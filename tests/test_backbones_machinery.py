@@ -33,6 +33,23 @@ def test_bpe_training_is_deterministic_and_cached(tmp_path, monkeypatch):
         bpe.train_bpe(601, corpus_size=100)
 
 
+def test_whole_numbers_make_every_three_digit_group_one_token(tmp_path, monkeypatch):
+    """LLaMA-3's vocabulary has every 1-3 digit group as a token; a small BPE learns only some of them."""
+    monkeypatch.setenv("LLAVIDA_CACHE", str(tmp_path))
+    vocab, merges = bpe.train_bpe(600, split_regex=bpe.LLAMA3_SPLIT_REGEX, corpus_size=100)
+    ranks = {m: i for i, m in enumerate(merges)}
+    numbers = [f"{n:03d}" for n in range(1000)] + [str(n) for n in range(100)]
+    assert sum(len(bpe._bpe_pieces(t, ranks)) > 1 for t in numbers) > 100  # what the fix is for
+    vocab2, merges2 = bpe.with_whole_numbers(vocab, merges)
+    ranks2 = {m: i for i, m in enumerate(merges2)}
+    assert all(bpe._bpe_pieces(t, ranks2) == [t] for t in numbers)
+    assert merges2[:len(merges)] == merges and all(vocab2[k] == v for k, v in vocab.items())  # only appended
+    assert bpe.with_whole_numbers(vocab, merges) == (vocab2, merges2)  # deterministic
+    # words tokenize as before: the new merges join digits only
+    text = "the ego vehicle keeps lane"
+    assert bpe._bpe_pieces(text, ranks2) == bpe._bpe_pieces(text, ranks)
+
+
 def test_corrupt_cache_entry_is_rebuilt(tmp_path, monkeypatch):
     monkeypatch.setenv("LLAVIDA_CACHE", str(tmp_path))
     want = bpe.train_bpe(500, corpus_size=50)

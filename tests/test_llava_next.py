@@ -282,5 +282,12 @@ def test_tiler_without_base_view_is_refused(backbone):
 def test_tiny_preset_size(backbone):
     tiny = backbone.preset("tiny")
     n = sum(p.numel() for p in tiny.model.parameters())
-    assert 2_000_000 < n < 10_000_000
-    assert tiny.model.config.vision_config.image_size == 112
+    assert 800_000 < n < 3_000_000  # about Qwen2.5-VL's tiny (1.0 M), the one the demo was tuned on
+    assert tiny.model.config.vision_config.image_size == 56
+    # tied head (the tiny preset; the 8B checkpoint and the test preset keep theirs untied), one tensor
+    model = tiny.model
+    assert model.get_output_embeddings().weight.data_ptr() == model.get_input_embeddings().weight.data_ptr()
+    test = backbone.preset("test").model
+    assert test.get_output_embeddings().weight.data_ptr() != test.get_input_embeddings().weight.data_ptr()
+    # every 1-3 digit group is one token, as in LLaMA-3's vocabulary
+    assert all(len(tiny.tokenizer.tokenize(f"{n:03d}")) == 1 for n in range(1000))

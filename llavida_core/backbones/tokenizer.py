@@ -127,6 +127,38 @@ def train_bpe(vocab_size: int, *, split_regex: str = QWEN2_SPLIT_REGEX, corpus_s
     return vocab, merges
 
 
+def _bpe_pieces(text: str, ranks: dict[tuple[str, str], int]) -> list[str]:
+    """``text`` split by byte-level BPE with merge ``ranks`` (for ASCII text, whose byte symbols are itself)."""
+    pieces = list(text)
+    while len(pieces) > 1:
+        pairs = [(ranks.get((a, b), len(ranks)), i) for i, (a, b) in enumerate(zip(pieces, pieces[1:]))]
+        rank, i = min(pairs)
+        if rank == len(ranks):
+            break
+        pieces[i:i + 2] = [pieces[i] + pieces[i + 1]]
+    return pieces
+
+
+def with_whole_numbers(vocab: dict[str, int], merges: list[tuple[str, str]], digits: int = 3):
+    """``(vocab, merges)`` extended so every string of 1..``digits`` digits is one token, as in the real
+    LLaMA-3 vocabulary (its pre-tokenizer cuts numbers into groups of up to three digits, and each group is
+    a token there). A small BPE learns only the groups its corpus repeats, so a number would otherwise come
+    out as one token or two, by chance. Merges are appended (lowest rank): shorter numbers first, each
+    joining the pieces the merges so far leave, left to right."""
+    vocab, merges = dict(vocab), list(merges)
+    ranks = {m: i for i, m in enumerate(merges)}
+    for width in range(2, digits + 1):
+        for n in range(10 ** width):
+            pieces = _bpe_pieces(f"{n:0{width}d}", ranks)
+            while len(pieces) > 1:
+                pair = (pieces[0], pieces[1])
+                ranks[pair] = len(merges)
+                merges.append(pair)
+                vocab.setdefault(pair[0] + pair[1], len(vocab))
+                pieces = [pair[0] + pair[1], *pieces[2:]]
+    return vocab, merges
+
+
 def _train(corpus: list[str], vocab_size: int, split_regex: str):
     # Deterministic: one thread, and the trainer breaks count ties by the pair's bytes.
     os.environ.setdefault("RAYON_NUM_THREADS", "1")

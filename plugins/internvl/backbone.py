@@ -75,21 +75,24 @@ PRESETS = {
         "v_ffn": 64,
         "tile": 56,
     },
-    # tiles of 112 px (64 patches → 16 tokens); a few M parameters
+    # The size of Qwen2.5-VL's tiny (128 x 4, rope theta 1e4: why there), so `compare` sets like against like
+    # and three fit its budget; tiles of 56 px (16 patches -> 4 tokens): the demo's 112x63 image at its own
+    # resolution (docs/benchmarks.md "Backbone comparison").
     "tiny": {
         "vocab": 2048,
         "corpus": 1200,
-        "hidden": 256,
+        "hidden": 128,
         "layers": 4,
         "heads": 4,
         "kv": 2,
-        "ffn": 512,
-        "head_dim": 64,
+        "ffn": 256,
+        "head_dim": 32,
         "v_hidden": 64,
-        "v_layers": 4,
+        "v_layers": 2,
         "v_heads": 4,
         "v_ffn": 128,
-        "tile": 112,
+        "tile": 56,
+        "rope_theta": 1e4,
     },
 }
 
@@ -191,7 +194,7 @@ class InternVL(HFBackbone):
                 "num_key_value_heads": s["kv"],
                 "head_dim": s["head_dim"],
                 "max_position_embeddings": 8192,
-                "rope_parameters": {"rope_type": "default", "rope_theta": 1e6},
+                "rope_parameters": {"rope_type": "default", "rope_theta": s.get("rope_theta", 1e6)},
                 "tie_word_embeddings": False,
                 "eos_token_id": ids["<|im_end|>"],
                 "pad_token_id": ids["<|endoftext|>"],

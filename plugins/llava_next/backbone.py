@@ -23,18 +23,24 @@ from llavida_core.errors import UserError
 from llavida_core.tiler import PAPER_TILER, Tiler
 from llavida_plugins.llava_next.template import BOS, EOT, IMAGE, PAD, SPECIAL_TOKENS, Llama3Template
 
-# Small configs of the real architecture (CLIP ViT + LLaMA, untied LM head as in the 8B checkpoint).
+# Small configs of the real architecture (CLIP ViT + LLaMA; test keeps the 8B checkpoint's untied LM head).
 PRESET_SIZES: dict[str, dict] = {
     "test": {"bpe_vocab": 1400,
              "text": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
                       "num_attention_heads": 4, "num_key_value_heads": 2},
              "vision": {"hidden_size": 32, "intermediate_size": 64, "num_hidden_layers": 2,
                         "num_attention_heads": 2, "image_size": 56, "patch_size": 14, "projection_dim": 32}},
-    "tiny": {"bpe_vocab": 2000,
-             "text": {"hidden_size": 256, "intermediate_size": 512, "num_hidden_layers": 4,
-                      "num_attention_heads": 8, "num_key_value_heads": 4},
-             "vision": {"hidden_size": 128, "intermediate_size": 512, "num_hidden_layers": 4,
-                        "num_attention_heads": 4, "image_size": 112, "patch_size": 14, "projection_dim": 128}},
+    # The size of Qwen2.5-VL's tiny (128 x 4, rope theta 1e4: why there), so `compare` sets like against like
+    # and three fit its budget; 56-px tiles: the demo's 112x63 image at its own resolution in the 2x2 grid
+    # (112-px tiles upsampled it 2x: 4x the tower's patches, no new pixels). docs/benchmarks.md "Backbone
+    # comparison".
+    # Tied embeddings (as LLaMA-3.2-1B): LLaMA-3 writes a number as up to 3-digit tokens, and an untied head
+    # trained from scratch did not learn to copy them (the demo's val L2 3.47 m, against 1.68 tied).
+    "tiny": {"bpe_vocab": 2000, "rope_theta": 1e4, "tie_word_embeddings": True,
+             "text": {"hidden_size": 128, "intermediate_size": 256, "num_hidden_layers": 4,
+                      "num_attention_heads": 4, "num_key_value_heads": 2},
+             "vision": {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2,
+                        "num_attention_heads": 4, "image_size": 56, "patch_size": 14, "projection_dim": 64}},
 }
 
 
@@ -113,9 +119,10 @@ class LlavaNextBackbone(HFBackbone):
         return PooledLlavaNextForConditionalGeneration
 
     def build_tokenizer(self, preset: str):
-        from llavida_core.backbones.tokenizer import LLAMA3_SPLIT_REGEX, train_bpe
+        from llavida_core.backbones.tokenizer import LLAMA3_SPLIT_REGEX, train_bpe, with_whole_numbers
 
-        vocab, merges = train_bpe(PRESET_SIZES[preset]["bpe_vocab"], split_regex=LLAMA3_SPLIT_REGEX)
+        # every 1-3 digit group one token, as in LLaMA-3's own vocabulary
+        vocab, merges = with_whole_numbers(*train_bpe(PRESET_SIZES[preset]["bpe_vocab"], split_regex=LLAMA3_SPLIT_REGEX))
         return llama3_tokenizer(vocab, merges, chat_template=self.chat_template.jinja)
 
     def build_processor(self, tokenizer, preset: str, options: BackboneOptions):
@@ -137,9 +144,10 @@ class LlavaNextBackbone(HFBackbone):
         sizes = PRESET_SIZES[preset]
         vision = sizes["vision"]
         pinpoints, stride = tiler_settings(PAPER_TILER, vision["image_size"])
+        tied = sizes.get("tie_word_embeddings", False)
         text = {"model_type": "llama", "vocab_size": len(tokenizer), "max_position_embeddings": 8192,
-                "rms_norm_eps": 1e-5, "rope_parameters": {"rope_type": "default", "rope_theta": 500000.0},
-                "tie_word_embeddings": False, "bos_token_id": tokenizer.convert_tokens_to_ids(BOS),
+                "rms_norm_eps": 1e-5, "rope_parameters": {"rope_type": "default", "rope_theta": sizes.get("rope_theta", 500000.0)},
+                "tie_word_embeddings": tied, "bos_token_id": tokenizer.convert_tokens_to_ids(BOS),
                 "eos_token_id": tokenizer.convert_tokens_to_ids(EOT), "pad_token_id": tokenizer.pad_token_id,
                 **sizes["text"]}
         return {"text_config": text,
@@ -147,7 +155,7 @@ class LlavaNextBackbone(HFBackbone):
                 "image_token_index": tokenizer.convert_tokens_to_ids(IMAGE), "image_grid_pinpoints": pinpoints,
                 "image_seq_length": (vision["image_size"] // vision["patch_size"]) ** 2,
                 "vision_feature_layer": -2, "vision_feature_select_strategy": "default",
-                "tie_word_embeddings": False, "spatial_pool_stride": stride}
+                "tie_word_embeddings": tied, "spatial_pool_stride": stride}
 
     def vision_tokens(self, config: dict, image_hw: tuple[int, int], options: BackboneOptions) -> dict:
         from llavida_plugins.llava_next.pooling import pooled_token_count
