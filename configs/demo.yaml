@@ -76,3 +76,9 @@ eval:
   direct_prefill: false
   max_samples: 120
   subset: spread
+backbones:
+  llava_next:
+    sft:
+      lr_llm: 0.004
+      lr_vision: 0.004
+      lr_projector: 0.004

@@ -314,6 +314,11 @@ PROFILES: dict[str, dict] = {
         # 120 val samples spread over every val scene (the first 120 are the first three scenes only).
         "eval": {"max_new_tokens": 100, "batch_size": 16, "direct_prefill": False, "max_samples": 120,
                  "subset": "spread"},
+        # What one backbone's tiny preset needs beside the recipe: LLaVA-NeXT writes numbers as LLaMA-3's
+        # 3-digit tokens, which the from-scratch model learns to copy more slowly than Qwen's single digits; at
+        # lr 2e-3 it only tied constant velocity in 2000 steps, at 4e-3 it beats it (Qwen2.5-VL at 4e-3 does
+        # not learn: docs/benchmarks.md "Backbone comparison").
+        "backbones": {"llava_next": {"sft": {"lr_llm": 4e-3, "lr_vision": 4e-3, "lr_projector": 4e-3}}},
     },
     # The test suite's end-to-end run (< 2 minutes): two scenes, a handful of steps.
     "test": {
@@ -466,10 +471,24 @@ def resolve(*, file: str | Path | None = None, overrides: dict | None = None,
     name = profile or overrides.get("profile") or user.get("profile") or PRESET_PROFILES.get(preset, "paper")
     if name not in PROFILES:
         raise UserError(f"unknown recipe profile {name!r}; known: {', '.join(sorted(PROFILES))}")
-    merged = deep_merge(PROFILES[name], _nested(user))
-    merged = deep_merge(merged, _nested(overrides))
+    backbone = overrides.get("backbone") or user.get("backbone") or PROFILES[name].get("backbone")
+    merged = deep_merge(_for_backbone(PROFILES[name], backbone, "profile"),
+                        _for_backbone(_nested(user), backbone, str(file)))
+    merged = deep_merge(merged, _for_backbone(_nested(overrides), backbone, "--set"))
     merged["profile"] = name
     return validate(merged, str(file) if file is not None else "config")
+
+
+def _for_backbone(layer: dict, backbone: str | None, where: str) -> dict:
+    """A layer with its ``backbones: {NAME: {...}}`` entry for the run's backbone merged over the rest (the
+    entries of other backbones dropped): what one backbone's preset needs beside a shared recipe."""
+    if "backbones" not in layer:
+        return layer
+    per = layer["backbones"]
+    if not isinstance(per, dict) or not all(isinstance(v, dict) for v in per.values()):
+        raise UserError(f"{where}: backbones: expected a mapping of backbone name to config values")
+    rest = {k: v for k, v in layer.items() if k != "backbones"}
+    return deep_merge(rest, per.get(backbone, {}))
 
 
 def _nested(layer: dict) -> dict:

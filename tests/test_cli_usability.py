@@ -275,7 +275,8 @@ def test_profile_help_says_what_each_profile_sets():
     for needle in (f"{demo['data']['synthetic']['scenes']} synthetic scenes",
                    f"{demo['data']['options']['prompt']['views']} view",
                    f"{demo['data']['options']['prompt']['answer_format']} answers",
-                   f"SFT {demo['sft']['max_steps']} steps at lr {demo['sft']['lr_llm']:g}",
+                   f"SFT {demo['sft']['max_steps']} steps at lr {demo['sft']['lr_llm']:g} "
+                   f"(llava_next {demo['backbones']['llava_next']['sft']['lr_llm']:g})",
                    f"eval on {demo['eval']['max_samples']} samples",
                    f"{test['data']['synthetic']['scenes']} scenes, SFT {test['sft']['max_steps']} steps, eval on "
                    f"{test['eval']['max_samples']} samples"):

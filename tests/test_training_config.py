@@ -103,13 +103,31 @@ def test_unreadable_files(tmp_path):
         resolve(file=tmp_path / "list.yaml")
 
 
+def test_a_profile_entry_for_one_backbone_applies_to_that_backbone_only(tmp_path):
+    llava = resolve(overrides={"backbone": "llava_next", "preset": "tiny"})
+    qwen = resolve(overrides={"backbone": "qwen25vl", "preset": "tiny"})
+    assert (llava.sft.lr_llm, llava.sft.lr_vision, llava.sft.lr_projector) == (4e-3, 4e-3, 4e-3)
+    assert qwen.sft.lr_llm == 2e-3 and llava.sft.max_steps == qwen.sft.max_steps  # the rest is shared
+    assert "backbones" not in llava.to_dict()  # a run's config holds the values, not the table
+    # a user's file and --set still win over it, and a file may have its own entries
+    f = tmp_path / "mine.yaml"
+    f.write_text("sft: {lr_llm: 0.001}\nbackbones: {qwen25vl: {sft: {max_steps: 7}}}\n")
+    assert resolve(file=f, overrides={"backbone": "llava_next", "preset": "tiny"}).sft.lr_llm == 1e-3
+    assert resolve(file=f, overrides={"backbone": "qwen25vl", "preset": "tiny"}).sft.max_steps == 7
+    assert resolve(overrides={"backbone": "llava_next", "preset": "tiny", "sft": {"lr_llm": 1e-4}}).sft.lr_llm == 1e-4
+    f.write_text("backbones: [llava_next]\n")
+    with pytest.raises(UserError, match="mine.yaml: backbones: expected a mapping"):
+        resolve(file=f, overrides={"backbone": "llava_next", "preset": "tiny"})
+
+
 def test_shipped_demo_profile_file_matches_the_built_in_profile():
     from llavida_core.config import export_profile
 
     assert (CONFIGS / "demo.yaml").read_text() == export_profile("demo")
     shipped = yaml.safe_load((CONFIGS / "demo.yaml").read_text())
-    assert resolve(overrides={"backbone": "qwen25vl", "preset": "tiny"}) == \
-        resolve(file=CONFIGS / "demo.yaml", overrides={"backbone": "qwen25vl", "preset": "tiny"})
+    for backbone in ("qwen25vl", "llava_next"):
+        assert resolve(overrides={"backbone": backbone, "preset": "tiny"}) == \
+            resolve(file=CONFIGS / "demo.yaml", overrides={"backbone": backbone, "preset": "tiny"})
     assert shipped["profile"] == "demo"
 
 

@@ -9,7 +9,8 @@ import typer
 # What each recipe profile sets (llavida_core/config.py PROFILES; tests/test_cli_usability.py keeps the numbers
 # equal). A constant: building the help text must not import the config module (pydantic) on every command.
 PROFILE_HELP = ("Recipe profile: paper (the paper's values; the default with --model); demo (the default with "
-                "--preset tiny: 120 synthetic scenes, front view, cm_fixed answers, SFT 2000 steps at lr 0.002, "
+                "--preset tiny: 120 synthetic scenes, front view, cm_fixed answers, SFT 2000 steps at lr 0.002 "
+                "(llava_next 0.004), "
                 "eval on 120 samples); test (the default with --preset test: 2 scenes, SFT 4 steps, eval on 8 "
                 "samples). `llavida config show --profile NAME` prints all of it.")
 
