@@ -316,8 +316,8 @@ PROFILES: dict[str, dict] = {
                  "subset": "spread"},
         # What one backbone's tiny preset needs beside the recipe: LLaVA-NeXT writes numbers as LLaMA-3's
         # 3-digit tokens, which the from-scratch model learns to copy more slowly than Qwen's single digits; at
-        # lr 2e-3 it only tied constant velocity in 2000 steps, at 4e-3 it beats it (Qwen2.5-VL at 4e-3 does
-        # not learn: docs/benchmarks.md "Backbone comparison").
+        # lr 2e-3 it only tied constant velocity in 2000 steps, at 4e-3 it beats it on seed 0, not on seed 1
+        # (Qwen2.5-VL at 4e-3 does not learn: docs/benchmarks.md "Backbone comparison").
         "backbones": {"llava_next": {"sft": {"lr_llm": 4e-3, "lr_vision": 4e-3, "lr_projector": 4e-3}}},
     },
     # The test suite's end-to-end run (< 2 minutes): two scenes, a handful of steps.
